@@ -1,0 +1,7 @@
+"""Pose estimators behind one interface (classical baselines and the learned cascade)."""
+
+from .base import (Candidate, Estimator, EstimatorOptions, PoseEstimate, available, build_estimator,
+                   register)
+
+__all__ = ["Candidate", "Estimator", "EstimatorOptions", "PoseEstimate", "available",
+           "build_estimator", "register"]

@@ -1,0 +1,72 @@
+"""Rigid poses (3x4 [R|t], object -> camera), projection and similarity transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3, 1)], 1)
+
+
+def to_homogeneous(pose: np.ndarray) -> np.ndarray:
+    """3x4 -> 4x4."""
+    out = np.eye(4)
+    out[:3, :] = np.asarray(pose, float)[:3, :]
+    return out
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`a ∘ b`: apply `b` first, then `a` (both 3x4)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return make_pose(a[:, :3] @ b[:, :3], a[:, :3] @ b[:, 3] + a[:, 3])
+
+
+def invert(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, float)
+    R, t = pose[:, :3], pose[:, 3]
+    return make_pose(R.T, -R.T @ t)
+
+
+def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,3) object points -> (N,3) camera points."""
+    pose = np.asarray(pose, float)
+    return np.asarray(points, float) @ pose[:, :3].T + pose[:, 3]
+
+
+def project(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
+    """(N,3) camera points -> (N,2) pixels (pixel centres at integer coordinates)."""
+    p = np.asarray(points_cam, float) @ np.asarray(K, float).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def project_points(K: np.ndarray, pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Project object points with pose and intrinsics."""
+    return project(K, transform_points(pose, points))
+
+
+def camera_center(pose: np.ndarray) -> np.ndarray:
+    """Camera centre in the object frame: c = -Rᵀt."""
+    pose = np.asarray(pose, float)
+    return -pose[:, :3].T @ pose[:, 3]
+
+
+def pixel_ray(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Unit viewing ray (camera frame) through pixel `uv`."""
+    d = np.linalg.solve(np.asarray(K, float), np.array([uv[0], uv[1], 1.0]))
+    return d / np.linalg.norm(d)
+
+
+def similarity_to_rigid(scale: float, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+    """`x_cam = s·R·x + t` -> rigid pose in a camera frame scaled by 1/s, plus that s.
+
+    Projection is unchanged by scaling camera coordinates, so the rigid pose
+    `[R | t/s]` renders the same image as the similarity transform.
+    """
+    return make_pose(R, np.asarray(t, float) / scale), float(scale)
+
+
+def rigid_to_similarity(pose: np.ndarray, scale: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """Inverse of `similarity_to_rigid`: returns (s, R, t·s)."""
+    pose = np.asarray(pose, float)
+    return float(scale), pose[:, :3].copy(), pose[:, 3] * scale

@@ -1,0 +1,213 @@
+"""The support set: the manifest users upload (JSON) and the in-memory set estimators build from.
+
+The manifest is the one JSON shape shared by support-set folders, `POST /objects`
+and the evaluation readers:
+
+    {"id": "ape", "extent": {"center": [x,y,z], "size": [sx,sy,sz]}, "units": "mm",
+     "up": [0,0,1]?, "views": [{"image": "000003.jpg", "K": 3x3, "pose": 3x4}]}
+
+`pose` is object -> camera in the object's units.  Images are RGB uint8 arrays.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from .geometry import ObjectFrame, estimate_up, is_rotation
+
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+MIN_VIEWS = 4
+
+
+def _finite(values, name: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} has non-finite values")
+    return arr
+
+
+def check_intrinsics(K) -> np.ndarray:
+    """A 3x3 pinhole K with positive finite focals and last row [0, 0, 1]."""
+    K = _finite(K, "K")
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got shape {list(K.shape)}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError("K focal lengths (K[0][0], K[1][1]) must be positive")
+    if not np.allclose(K[2], [0, 0, 1], atol=1e-6) or abs(K[1, 0]) > 1e-9:
+        raise ValueError("K must be upper triangular with last row [0, 0, 1]")
+    return K
+
+
+def check_pose(pose) -> np.ndarray:
+    """A 3x4 [R|t] with orthonormal, right-handed R and finite t."""
+    P = _finite(pose, "pose")
+    if P.shape != (3, 4):
+        raise ValueError(f"pose must be 3x4 [R|t], got shape {list(P.shape)}")
+    if not is_rotation(P[:, :3], tol=1e-3):
+        raise ValueError("pose rotation is not orthonormal with determinant +1")
+    return P
+
+
+class Extent(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    center: list[float] | None = Field(None, min_length=3, max_length=3)
+    size: list[float] | None = Field(None, min_length=3, max_length=3)
+    points: list[list[float]] | None = Field(None, min_length=1)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Extent:
+        if self.points is not None:
+            pts = _finite(self.points, "extent.points")
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise ValueError("extent.points must be a list of [x, y, z]")
+        elif self.center is None or self.size is None:
+            raise ValueError("extent needs either center and size, or points")
+        else:
+            _finite(self.center, "extent.center")
+            if np.any(_finite(self.size, "extent.size") <= 0):
+                raise ValueError("extent.size must be positive")
+        return self
+
+
+class ViewSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    image: str = Field(min_length=1, max_length=255)
+    K: list[list[float]]
+    pose: list[list[float]]
+
+    @field_validator("image")
+    @classmethod
+    def _plain_name(cls, v: str) -> str:
+        if "/" in v or "\\" in v or v in (".", "..") or "\x00" in v:
+            raise ValueError("image must be a plain file name (no directories)")
+        return v
+
+    @field_validator("K")
+    @classmethod
+    def _k(cls, v):
+        check_intrinsics(v)
+        return v
+
+    @field_validator("pose")
+    @classmethod
+    def _pose(cls, v):
+        check_pose(v)
+        return v
+
+
+class Manifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: str = Field(pattern=ID_PATTERN)
+    extent: Extent
+    units: str = Field("mm", min_length=1, max_length=16)
+    up: list[float] | None = Field(None, min_length=3, max_length=3)
+    views: list[ViewSpec] = Field(min_length=MIN_VIEWS)
+
+    @field_validator("up")
+    @classmethod
+    def _up(cls, v):
+        if v is not None and (not np.all(np.isfinite(v)) or np.linalg.norm(v) < 1e-9):
+            raise ValueError("up must be a finite non-zero vector")
+        return v
+
+    @model_validator(mode="after")
+    def _unique_images(self) -> Manifest:
+        names = [v.image for v in self.views]
+        if len(set(names)) != len(names):
+            raise ValueError("views[].image names must be unique")
+        return self
+
+    def object_frame(self) -> ObjectFrame:
+        up = self.up if self.up is not None else estimate_up([v.pose for v in self.views])
+        if self.extent.points is not None:
+            return ObjectFrame.from_points(self.extent.points, up)
+        return ObjectFrame.from_box(self.extent.center, self.extent.size, up)
+
+
+@dataclass
+class SupportView:
+    image: np.ndarray  # HxWx3 RGB uint8
+    K: np.ndarray  # 3x3
+    pose: np.ndarray  # 3x4 object -> camera, user units
+    name: str = ""
+
+
+@dataclass
+class SupportSet:
+    id: str
+    frame: ObjectFrame
+    views: list[SupportView]
+    units: str = "mm"
+    meta: dict = field(default_factory=dict)
+
+    def normalised_poses(self) -> list[np.ndarray]:
+        return [self.frame.normalise_pose(v.pose) for v in self.views]
+
+    def subset(self, indices) -> SupportSet:
+        return SupportSet(self.id, self.frame, [self.views[i] for i in indices], self.units,
+                          dict(self.meta))
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """Encoded bytes (PNG/JPEG/...) -> RGB uint8; raises ValueError when not decodable."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if img is None:
+        raise ValueError("not a decodable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    return decode_image(Path(path).read_bytes())
+
+
+def support_set_from_manifest(manifest: Manifest, images: dict[str, np.ndarray]) -> SupportSet:
+    """Pair a validated manifest with decoded images (keyed by `views[].image`)."""
+    missing = [v.image for v in manifest.views if v.image not in images]
+    if missing:
+        raise ValueError(f"no image for views: {missing[:5]}")
+    views = [SupportView(images[v.image], np.asarray(v.K, float), np.asarray(v.pose, float), v.image)
+             for v in manifest.views]
+    return SupportSet(manifest.id, manifest.object_frame(), views, manifest.units)
+
+
+def load_support_folder(folder: str | Path) -> SupportSet:
+    """A support-set folder: `manifest.json` plus the images it names."""
+    folder = Path(folder)
+    manifest = Manifest.model_validate(json.loads((folder / "manifest.json").read_text()))
+    images = {v.image: read_image(folder / v.image) for v in manifest.views}
+    return support_set_from_manifest(manifest, images)
+
+
+def manifest_for(support: SupportSet, image_names: list[str] | None = None) -> Manifest:
+    """The manifest that describes `support` (extent as the frame's bounding box of the sphere)."""
+    names = image_names or [v.name or f"{i:06d}.png" for i, v in enumerate(support.views)]
+    half = support.frame.diameter / np.sqrt(3.0)
+    return Manifest(
+        id=support.id, units=support.units, up=support.frame.up.tolist(),
+        extent=Extent(center=support.frame.center.tolist(), size=[half] * 3),
+        views=[ViewSpec(image=n, K=v.K.tolist(), pose=v.pose.tolist())
+               for n, v in zip(names, support.views, strict=True)],
+    )
+
+
+def write_support_folder(support: SupportSet, folder: str | Path,
+                         box: tuple[list[float], list[float]] | None = None) -> Path:
+    """Write `support` as a support-set folder (PNG images); `box` keeps an exact extent."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    names = [Path(v.name).stem + ".png" if v.name else f"{i:06d}.png"
+             for i, v in enumerate(support.views)]
+    manifest = manifest_for(support, names)
+    if box is not None:
+        manifest.extent = Extent(center=list(box[0]), size=list(box[1]))
+    for n, v in zip(names, support.views, strict=True):
+        cv2.imwrite(str(folder / n), cv2.cvtColor(v.image, cv2.COLOR_RGB2BGR))
+    (folder / "manifest.json").write_text(manifest.model_dump_json(indent=1, exclude_none=True))
+    return folder
