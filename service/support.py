@@ -150,8 +150,9 @@ class SupportSet:
         return [self.frame.normalise_pose(v.pose) for v in self.views]
 
     def subset(self, indices) -> SupportSet:
-        return SupportSet(self.id, self.frame, [self.views[i] for i in indices], self.units,
-                          dict(self.meta))
+        return SupportSet(
+            self.id, self.frame, [self.views[i] for i in indices], self.units, dict(self.meta)
+        )
 
 
 def decode_image(data: bytes) -> np.ndarray:
@@ -172,8 +173,10 @@ def support_set_from_manifest(manifest: Manifest, images: dict[str, np.ndarray])
     missing = [v.image for v in manifest.views if v.image not in images]
     if missing:
         raise ValueError(f"no image for views: {missing[:5]}")
-    views = [SupportView(images[v.image], np.asarray(v.K, float), np.asarray(v.pose, float), v.image)
-             for v in manifest.views]
+    views = [
+        SupportView(images[v.image], np.asarray(v.K, float), np.asarray(v.pose, float), v.image)
+        for v in manifest.views
+    ]
     return SupportSet(manifest.id, manifest.object_frame(), views, manifest.units)
 
 
@@ -190,20 +193,27 @@ def manifest_for(support: SupportSet, image_names: list[str] | None = None) -> M
     names = image_names or [v.name or f"{i:06d}.png" for i, v in enumerate(support.views)]
     half = support.frame.diameter / np.sqrt(3.0)
     return Manifest(
-        id=support.id, units=support.units, up=support.frame.up.tolist(),
+        id=support.id,
+        units=support.units,
+        up=support.frame.up.tolist(),
         extent=Extent(center=support.frame.center.tolist(), size=[half] * 3),
-        views=[ViewSpec(image=n, K=v.K.tolist(), pose=v.pose.tolist())
-               for n, v in zip(names, support.views, strict=True)],
+        views=[
+            ViewSpec(image=n, K=v.K.tolist(), pose=v.pose.tolist())
+            for n, v in zip(names, support.views, strict=True)
+        ],
     )
 
 
-def write_support_folder(support: SupportSet, folder: str | Path,
-                         box: tuple[list[float], list[float]] | None = None) -> Path:
+def write_support_folder(
+    support: SupportSet, folder: str | Path, box: tuple[list[float], list[float]] | None = None
+) -> Path:
     """Write `support` as a support-set folder (PNG images); `box` keeps an exact extent."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    names = [Path(v.name).stem + ".png" if v.name else f"{i:06d}.png"
-             for i, v in enumerate(support.views)]
+    names = [
+        Path(v.name).stem + ".png" if v.name else f"{i:06d}.png"
+        for i, v in enumerate(support.views)
+    ]
     manifest = manifest_for(support, names)
     if box is not None:
         manifest.extent = Extent(center=list(box[0]), size=list(box[1]))

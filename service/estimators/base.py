@@ -72,14 +72,20 @@ def available() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def build_estimator(name: str, support: SupportSet,
-                    options: EstimatorOptions | None = None) -> Estimator:
+def estimator_class(name: str) -> type[Estimator]:
+    """The registered class (for class-level hooks such as `check_ready`)."""
     _load_builtin()
     if name not in _REGISTRY:
         raise KeyError(f"unknown estimator {name!r}; available: {sorted(_REGISTRY)}")
-    return _REGISTRY[name](support, options)
+    return _REGISTRY[name]
+
+
+def build_estimator(
+    name: str, support: SupportSet, options: EstimatorOptions | None = None
+) -> Estimator:
+    return estimator_class(name)(support, options)
 
 
 def _load_builtin() -> None:
     # Imported lazily so that importing the interface never pulls every estimator.
-    from . import nearest_view, sift_pnp  # noqa: F401
+    from . import cascade, nearest_view, sift_pnp  # noqa: F401

@@ -44,10 +44,20 @@ class CropWarp:
     def to_source_pixels(self, uv: np.ndarray) -> np.ndarray:
         return _apply_h(np.linalg.inv(self.H), uv)
 
-    def warp(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR,
-             border_value: float | tuple = 0) -> np.ndarray:
-        return cv2.warpPerspective(image, self.H, (self.size, self.size), flags=interpolation,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)
+    def warp(
+        self,
+        image: np.ndarray,
+        interpolation: int = cv2.INTER_LINEAR,
+        border_value: float | tuple = 0,
+    ) -> np.ndarray:
+        return cv2.warpPerspective(
+            image,
+            self.H,
+            (self.size, self.size),
+            flags=interpolation,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=border_value,
+        )
 
     def rotated(self, angle: float) -> CropWarp:
         """The same crop turned in-plane by `angle` (radians; clockwise on screen for > 0)."""
@@ -71,7 +81,9 @@ def look_at_rotation(direction: np.ndarray, up: np.ndarray | None = None) -> np.
     z = np.asarray(direction, float).reshape(3)
     z = z / np.linalg.norm(z)
     candidates = ([] if up is None else [np.asarray(up, float).reshape(3)]) + [
-        np.array([0.0, -1.0, 0.0]), np.array([1.0, 0.0, 0.0])]
+        np.array([0.0, -1.0, 0.0]),
+        np.array([1.0, 0.0, 0.0]),
+    ]
     for u in candidates:
         u_perp = u - (u @ z) * z
         n = np.linalg.norm(u_perp)
@@ -90,9 +102,16 @@ def focal_along_ray(K: np.ndarray, uv) -> float:
     return float(np.sqrt(K[0, 0] * K[1, 1]) / cos)
 
 
-def object_crop(K: np.ndarray, pose: np.ndarray, *, center=(0.0, 0.0, 0.0), diameter: float = 2.0,
-                up: np.ndarray | None = None, size: int = CROP_SIZE,
-                fill: float = CROP_FILL) -> CropWarp:
+def object_crop(
+    K: np.ndarray,
+    pose: np.ndarray,
+    *,
+    center=(0.0, 0.0, 0.0),
+    diameter: float = 2.0,
+    up: np.ndarray | None = None,
+    size: int = CROP_SIZE,
+    fill: float = CROP_FILL,
+) -> CropWarp:
     """Crop looking at the object centre of a posed view (support views, training renders).
 
     `up` is in the object frame; the object sphere of `diameter` spans `fill * size`.
@@ -107,8 +126,9 @@ def object_crop(K: np.ndarray, pose: np.ndarray, *, center=(0.0, 0.0, 0.0), diam
     return CropWarp(K_new @ R_align @ np.linalg.inv(K), K_new, R_align, size)
 
 
-def ray_crop(K: np.ndarray, uv, scale: float, *, up_cam: np.ndarray | None = None,
-             size: int = CROP_SIZE) -> CropWarp:
+def ray_crop(
+    K: np.ndarray, uv, scale: float, *, up_cam: np.ndarray | None = None, size: int = CROP_SIZE
+) -> CropWarp:
     """Crop looking along the ray through pixel `uv` (queries around a detection).
 
     `scale` = object diameter in the source image / (fill * size), measured
@@ -121,8 +141,15 @@ def ray_crop(K: np.ndarray, uv, scale: float, *, up_cam: np.ndarray | None = Non
     return CropWarp(K_new @ R_align @ np.linalg.inv(K), K_new, R_align, size)
 
 
-def apparent_scale(K: np.ndarray, pose: np.ndarray, *, center=(0.0, 0.0, 0.0),
-                   diameter: float = 2.0, size: int = CROP_SIZE, fill: float = CROP_FILL) -> float:
+def apparent_scale(
+    K: np.ndarray,
+    pose: np.ndarray,
+    *,
+    center=(0.0, 0.0, 0.0),
+    diameter: float = 2.0,
+    size: int = CROP_SIZE,
+    fill: float = CROP_FILL,
+) -> float:
     """The detector's scale target for a posed object: inverse of `ray_crop`'s scale."""
     pose = np.asarray(pose, float)
     p = pose[:, :3] @ np.asarray(center, float) + pose[:, 3]
@@ -134,3 +161,39 @@ def _apply_h(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
     uv = np.asarray(uv, float).reshape(-1, 2)
     p = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.asarray(H, float).T
     return p[:, :2] / p[:, 2:3]
+
+
+def sub_crop(K_old: np.ndarray, angle: float, size: int = CROP_SIZE) -> CropWarp:
+    """A crop of a crop: same focal, turned in-plane by `angle`, `size`² about the centre.
+
+    Support views are stored as wide upright crops; turning them to any angle
+    this way needs no full image, and a wide enough source leaves no black corners.
+    """
+    K_old = np.asarray(K_old, float)
+    K_new = crop_intrinsics(K_old[0, 0], size)
+    Rz = rot_z(angle)
+    return CropWarp(K_new @ Rz @ np.linalg.inv(K_old), K_new, Rz, size)
+
+
+def inplane_angle(R_src: np.ndarray, R_dst: np.ndarray) -> float:
+    """Angle of the rotation about the optical axis that best turns view `R_src` into `R_dst`.
+
+    Both are object -> camera rotations; exact when the views share a viewing
+    direction, a least-squares fit of the 2x2 image-plane block otherwise.
+    """
+    M = np.asarray(R_dst, float) @ np.asarray(R_src, float).T
+    return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
+
+
+def sphere_box(K: np.ndarray, pose: np.ndarray, *, center=(0.0, 0.0, 0.0),
+               diameter: float = 2.0) -> np.ndarray:
+    """[x0, y0, x1, y1]: square box of the object sphere's apparent diameter about its centre.
+
+    This is what a detection (centre + scale) describes, so detections are
+    scored against it rather than against a tight mask box.
+    """
+    pose = np.asarray(pose, float)
+    p = pose[:, :3] @ np.asarray(center, float) + pose[:, 3]
+    uv = (np.asarray(K, float) @ p)[:2] / p[2]
+    half = 0.5 * focal_along_ray(K, uv) * diameter / float(np.linalg.norm(p))
+    return np.concatenate([uv - half, uv + half])

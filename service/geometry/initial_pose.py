@@ -9,8 +9,16 @@ from .poses import make_pose
 from .rotations import rot_z
 
 
-def initial_pose(K_query: np.ndarray, center_px, scale: float, support_pose_crop: np.ndarray,
-                 support_K_crop: np.ndarray, angle: float, *, size: int = CROP_SIZE) -> np.ndarray:
+def initial_pose(
+    K_query: np.ndarray,
+    center_px,
+    scale: float,
+    support_pose_crop: np.ndarray,
+    support_K_crop: np.ndarray,
+    angle: float,
+    *,
+    size: int = CROP_SIZE,
+) -> np.ndarray:
     """Normalised object -> query camera pose.
 
     The selected support crop (pose `support_pose_crop` in its look-at crop
@@ -21,7 +29,10 @@ def initial_pose(K_query: np.ndarray, center_px, scale: float, support_pose_crop
     """
     sp = np.asarray(support_pose_crop, float)
     warp = ray_crop(K_query, center_px, scale, size=size)
-    depth = float(np.linalg.norm(sp[:, 3])) * focal_along_ray(K_query, center_px) / (
-        float(support_K_crop[0, 0]) * scale)
+    depth = (
+        float(np.linalg.norm(sp[:, 3]))
+        * focal_along_ray(K_query, center_px)
+        / (float(support_K_crop[0, 0]) * scale)
+    )
     pose_crop = make_pose(rot_z(angle) @ sp[:, :3], np.array([0.0, 0.0, depth]))
     return warp.pose_from_crop(pose_crop)

@@ -24,8 +24,11 @@ class ObjectFrame:
     def from_box(center, size, up=None) -> ObjectFrame:
         """Axis-aligned box (centre, size) -> the sphere through its corners."""
         size = np.abs(np.asarray(size, float).reshape(3))
-        return ObjectFrame(np.asarray(center, float).reshape(3), float(np.linalg.norm(size)),
-                           _unit(up if up is not None else (0.0, 0.0, 1.0)))
+        return ObjectFrame(
+            np.asarray(center, float).reshape(3),
+            float(np.linalg.norm(size)),
+            _unit(up if up is not None else (0.0, 0.0, 1.0)),
+        )
 
     @staticmethod
     def from_points(points, up=None) -> ObjectFrame:

@@ -6,7 +6,9 @@ import numpy as np
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return np.concatenate([np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3, 1)], 1)
+    return np.concatenate(
+        [np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3, 1)], 1
+    )
 
 
 def to_homogeneous(pose: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ def rot_y(angle: float) -> np.ndarray:
 
 
 def rot_z(angle: float) -> np.ndarray:
-    """Rotation about the optical axis; in an image (y down) a positive angle turns content clockwise."""
+    """Rotation about the optical axis; a positive angle turns image content clockwise (y down)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 

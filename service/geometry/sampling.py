@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def farthest_point_sampling(points: np.ndarray, k: int, *, start: int | None = None,
-                            directions: bool = False) -> np.ndarray:
+def farthest_point_sampling(
+    points: np.ndarray, k: int, *, start: int | None = None, directions: bool = False
+) -> np.ndarray:
     """Indices of `k` points in FPS order; every prefix of the order is itself spread.
 
     `start` defaults to the point farthest from the centroid, which makes the

@@ -1,0 +1,36 @@
+"""`cascade-torch`: the learned pipeline on PyTorch eager runners, for evaluation and parity.
+
+    python -m service.evaluate bop ... --estimator cascade-torch \
+        --estimator-module model_export.estimator_torch
+
+The checkpoint comes from `CAS6D_CHECKPOINT` (default: runs/cas6d.pt).
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+
+from service.estimators.base import register
+from service.estimators.cascade import CascadeEstimator
+
+from .nets import Cas6D
+from .runners_torch import TorchRunners
+
+DEFAULT_CHECKPOINT = "runs/cas6d.pt"
+
+
+@lru_cache(maxsize=2)
+def torch_runners(path: str) -> TorchRunners:
+    model, _ = Cas6D.load(path)
+    return TorchRunners(model)
+
+
+@register("cascade-torch")
+class TorchCascadeEstimator(CascadeEstimator):
+    def make_runners(self):
+        return torch_runners(self.options.extra.get("checkpoint")
+                             or os.environ.get("CAS6D_CHECKPOINT", DEFAULT_CHECKPOINT))
+
+    def rotations_deg(self):
+        return self.runners.model.cfg.selector.rotations_deg

@@ -1,0 +1,121 @@
+"""Training batches: synthetic samples -> NumPy arrays in exactly the runtime's layout.
+
+Support crops for the selector and refiner go through the service's own
+`support_crops` / `rotated_crops` / `stage_inputs`, so training sees the
+crops, rotations and volume grids the service will compute.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.cascade.prepare import rotated_crops, support_crops
+from service.geometry import CROP_SIZE
+
+from ..synth import SynthConfig, make_generator
+from ..synth.dataset import worker_indices
+
+DETECT_FACTOR = 0.5  # query canvases are resized by this before detection (runtime: max_side)
+ROTATIONS = np.radians([-90.0, -45.0, 0.0, 45.0, 90.0])
+SELECTOR_VIEWS = 16
+
+
+@dataclass
+class Batch:
+    module: str
+    arrays: dict
+
+
+def _resize(img: np.ndarray, factor: float) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    size = (round(w * factor), round(h * factor))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+class ModuleStream:
+    """Deterministic stream of training arrays for one module (one per DataLoader worker)."""
+
+    def __init__(self, module: str, seed: int, split: str = "train",
+                 selector_views: int = SELECTOR_VIEWS):
+        self.module = module
+        self.cfg = SynthConfig(split=split)
+        self.gen = make_generator(module, seed, self.cfg)
+        self.selector_views = selector_views
+        self._rot_cache: OrderedDict = OrderedDict()
+
+    def sample(self, index: int) -> dict:
+        s = self.gen(index)
+        return getattr(self, f"_{self.module}")(s, index)
+
+    def _detector(self, s, index: int) -> dict:
+        a = DETECT_FACTOR
+        return {
+            "image": _resize(s.image, a),
+            "center": ((s.center + 0.5) * a - 0.5).astype(np.float32),
+            "log2_scale": np.float32(np.log2(s.scale * a)),
+            "supports": s.support.images,
+            "group": np.int64(index // self.cfg.group_size),
+        }
+
+    def _rotated_support(self, index: int):
+        """Wide crops of the group's support photos, turned by the selector rotations."""
+        g = index // self.cfg.group_size
+        if g not in self._rot_cache:
+            sup = self.gen.group(g).support
+            n = self.gen.n_support
+            crops = support_crops(sup.images[:n], sup.K[:n], sup.poses[:n], sup.up, CROP_SIZE)
+            self._rot_cache[g] = (rotated_crops(crops, ROTATIONS, CROP_SIZE), crops.view_dirs)
+            while len(self._rot_cache) > 2:
+                self._rot_cache.popitem(last=False)
+        return self._rot_cache[g]
+
+    def _selector(self, s, index: int) -> dict:
+        """All samples of a group share its first `selector_views` supports (FPS order), as
+        the runtime compares the query with every support view; the target is the nearest."""
+        rot, dirs = self._rotated_support(index)
+        n = min(self.selector_views, len(dirs))
+        target_view = int(np.argmax(s.view_cos[:n]))
+        diff = np.angle(np.exp(1j * (s.view_angles[target_view] - ROTATIONS)))
+        r = int(np.argmin(np.abs(diff)))
+        return {
+            "query": s.query, "supports": rot[:n], "view_dirs": dirs[:n],
+            "group": np.int64(index // self.cfg.group_size),
+            "target_view": np.int64(target_view), "target_rot": np.int64(r),
+            "target_residual": np.float32(diff[r]),
+            "view_cos": s.view_cos[:n].astype(np.float32),
+        }
+
+    def _refiner(self, s, index: int) -> dict:
+        return {
+            "query": s.query, "query_K": s.query_K, "pose_init": s.pose_init,
+            "pose_gt": s.pose_gt, "supports": s.support.images, "support_K": s.support.K,
+            "support_poses": s.support.poses,
+        }
+
+
+def collate(items: list[dict]) -> dict:
+    return {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
+
+
+def torch_loader(module: str, seed: int, batch: int, workers: int, start: int = 0,
+                 split: str = "train"):
+    """Endless DataLoader of collated NumPy batches; index blocks follow object groups."""
+    import torch
+    from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+    class _DS(IterableDataset):
+        def __iter__(self):
+            info = get_worker_info()
+            wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
+            stream = ModuleStream(module, seed, split)
+            for i in worker_indices(start, None, wid, nw, stream.cfg.group_size):
+                yield stream.sample(i)
+
+    del torch
+    return DataLoader(_DS(), batch_size=batch, num_workers=workers, collate_fn=collate,
+                      persistent_workers=workers > 0, prefetch_factor=4 if workers else None)

@@ -1,0 +1,186 @@
+"""The training loop: round-robin over modules, checkpoints with resume, CSV logs, curves.
+
+    python -m model_export.train --out runs/cpu --steps 3000 --modules detector,selector,refiner
+
+Every step draws one batch per module and sums their losses; the FPN layers
+are shared.  `runs/<name>/last.pt` holds model + optimiser + step and is
+resumed automatically; `model.pt` is the weights-only checkpoint that
+evaluation and export read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..nets import Cas6D
+from ..nets.config import PROFILES
+from .data import torch_loader
+from .objectives import OBJECTIVES
+
+
+def parse(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="train Cas6D on synthetic renders")
+    ap.add_argument("--out", default="runs/cpu")
+    ap.add_argument("--profile", default="cpu", choices=sorted(PROFILES))
+    ap.add_argument("--modules", default="detector,selector,refiner")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch", default="detector=4,selector=4,refiner=8")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--workers", type=int, default=1, help="DataLoader workers per module")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (AMX CPUs)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--ckpt-every", type=int, default=100)
+    ap.add_argument("--val-every", type=int, default=500)
+    ap.add_argument("--val-batches", type=int, default=8)
+    ap.add_argument("--time-limit", type=float, default=math.inf, help="stop after N minutes")
+    return ap.parse_args(argv)
+
+
+def _batch_sizes(spec: str) -> dict[str, int]:
+    return {k: int(v) for k, v in (p.split("=") for p in spec.split(","))}
+
+
+def save_state(path: Path, model, opt, step: int, args) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                "config": model.cfg.to_dict(), "args": vars(args)}, tmp)
+    tmp.replace(path)
+
+
+def validate(model: Cas6D, modules, args, batches: int) -> dict:
+    model.eval()
+    out = {}
+    with torch.no_grad():
+        for m in modules:
+            it = iter(torch_loader(m, args.seed + 999, _batch_sizes(args.batch)[m], 0,
+                                   split="val"))
+            stats = [OBJECTIVES[m](model, next(it))[1] for _ in range(batches)]
+            for k in stats[0]:
+                out[f"val_{m}_{k}"] = float(np.mean([s[k] for s in stats]))
+    model.train()
+    return out
+
+
+def plot_curves(csv_path: Path, png_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with csv_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    keys = [k for k in rows[0] if k not in ("step", "time_s") and k]
+    cols = 3
+    nrow = math.ceil(len(keys) / cols)
+    fig, axes = plt.subplots(nrow, cols, figsize=(4 * cols, 2.6 * nrow), squeeze=False)
+    for ax, k in zip(axes.flat, keys, strict=False):
+        pts = [(int(r["step"]), float(r[k])) for r in rows if r.get(k) not in ("", None)]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), lw=1)
+        ax.set_title(k, fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(keys):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    modules = [m for m in args.modules.split(",") if m]
+    model = Cas6D(PROFILES[args.profile])
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
+    step = 0
+    last = out / "last.pt"
+    if last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["opt"])
+        step = int(ckpt["step"])
+        print(f"resumed from {last} at step {step}", flush=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(
+            s / max(args.steps, 1), 1.0))), last_epoch=step - 1)
+    sizes = _batch_sizes(args.batch)
+    loaders = {m: iter(torch_loader(m, args.seed, sizes[m], args.workers,
+                                    start=step * sizes[m])) for m in modules}
+    log_path = out / "log.csv"
+    fields = ["step", "time_s", "lr"] + [f"{m}_{k}" for m in modules for k in _metric_keys(m)] + \
+        [f"val_{m}_{k}" for m in modules for k in _metric_keys(m)]
+    new_log = not log_path.exists()
+    log_f = log_path.open("a", newline="")
+    writer = csv.DictWriter(log_f, fieldnames=fields, extrasaction="ignore")
+    if new_log:
+        writer.writeheader()
+    t0 = time.time()
+    model.train()
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else nullcontext()
+    acc: dict[str, list] = {}
+    while step < args.steps and (time.time() - t0) / 60 < args.time_limit:
+        opt.zero_grad(set_to_none=True)
+        total = 0.0
+        for m in modules:
+            batch = next(loaders[m])
+            with autocast:
+                loss, stats = OBJECTIVES[m](model, batch)
+            loss.backward()
+            total += float(loss)
+            for k, v in stats.items():
+                acc.setdefault(f"{m}_{k}", []).append(v)
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
+        opt.step()
+        sched.step()
+        step += 1
+        row = None
+        if step % args.log_every == 0:
+            row = {"step": step, "time_s": round(time.time() - t0, 1),
+                   "lr": opt.param_groups[0]["lr"]}
+            row.update({k: float(np.mean(v)) for k, v in acc.items()})
+            acc = {}
+            print(json.dumps({k: round(v, 4) if isinstance(v, float) else v
+                              for k, v in row.items()}), flush=True)
+        if step % args.val_every == 0 or step == args.steps:
+            row = row or {"step": step, "time_s": round(time.time() - t0, 1)}
+            row.update(validate(model, modules, args, args.val_batches))
+            print("val", json.dumps({k: round(v, 4) for k, v in row.items()
+                                     if k.startswith("val_")}), flush=True)
+        if row is not None:
+            writer.writerow(row)
+            log_f.flush()
+        if step % args.ckpt_every == 0 or step == args.steps:
+            save_state(last, model, opt, step, args)
+            model.save(out / "model.pt", provenance={
+                "data": "synthetic renders (model_export.synth, train split)",
+                "steps": step, "profile": args.profile, "modules": modules,
+                "train_minutes": round((time.time() - t0) / 60, 1)})
+            plot_curves(log_path, out / "curves.png")
+    log_f.close()
+
+
+def _metric_keys(module: str) -> list[str]:
+    return {"detector": ["loss", "peak_hit"], "selector": ["loss", "top1", "top3", "res_err_deg"],
+            "refiner": ["loss", "s1_before", "s1_after", "s2_before", "s2_after", "s3_before",
+                        "s3_after"]}[module]
+
+
+if __name__ == "__main__":
+    main()

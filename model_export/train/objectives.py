@@ -1,0 +1,145 @@
+"""Per-module losses on collated batches (NumPy in, scalar torch loss + metrics out).
+
+Detector: CenterNet focal loss on a Gaussian heat map at stride 8, L1 on
+log2 scale and sub-cell offset at the true cell.  Selector: cross-entropy
+over all (view, rotation) pairs, L1 on the residual angle of the true pair.
+Refiner: per stage, the point distance of design §5 between the cube moved by
+the predicted and by the true pose (plus a small cross-entropy on the true
+bin) and a confidence target; stages run in sequence with the pose detached.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from service.cascade.pipeline import stage_inputs
+from service.geometry import CROP_SIZE
+from service.geometry.cascade import cube_points
+
+from ..nets import Cas6D
+from ..nets.losses import apply_residual, bin_targets, point_loss
+
+STRIDE = 8
+CONF_THRESHOLD = 0.1  # point distance (object radii) under which a candidate counts as right
+
+
+def _chw(images: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float()
+
+
+def _group_features(model: Cas6D, b: dict, crops_per_sample: tuple[int, ...]) -> torch.Tensor:
+    """f8 of each sample's support crops, computed once per object group in the batch."""
+    groups, first, inverse = np.unique(b["group"], return_index=True, return_inverse=True)
+    sup = b["supports"][first]
+    f8 = model.features(_chw(sup.reshape(-1, *sup.shape[-3:])))[0]
+    f8 = f8.reshape(len(groups), *crops_per_sample, *f8.shape[1:])
+    return f8[torch.from_numpy(inverse.reshape(-1))]
+
+
+def detector_loss(model: Cas6D, b: dict):
+    img = _chw(b["image"])
+    q8 = model.features(img)[0]
+    s8 = _group_features(model, b, (b["supports"].shape[1],))
+    losses, hits = [], []
+    for i in range(len(img)):
+        heat, log2s, off = model.detector(q8[i : i + 1], s8[i])
+        h, w = heat.shape[-2:]
+        c = torch.from_numpy(b["center"][i])
+        cell = torch.clamp(((c + 0.5) / STRIDE).floor().long(), min=0)
+        j, k = int(min(cell[0], w - 1)), int(min(cell[1], h - 1))
+        ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        gx, gy = (c[0] + 0.5) / STRIDE - 0.5, (c[1] + 0.5) / STRIDE - 0.5
+        sigma = max(1.0, float(2 ** b["log2_scale"][i]) * 0.95 * CROP_SIZE / STRIDE / 6)
+        target = torch.exp(-((xs - gx) ** 2 + (ys - gy) ** 2) / (2 * sigma**2))
+        target[k, j] = 1.0
+        p = torch.sigmoid(heat[0]).clamp(1e-4, 1 - 1e-4)
+        pos = target == 1.0
+        focal = -(((1 - p) ** 2) * torch.log(p))[pos].sum() - (
+            ((1 - target) ** 4) * (p**2) * torch.log(1 - p))[~pos].sum()
+        off_t = torch.stack([(c[0] + 0.5) / STRIDE - (j + 0.5), (c[1] + 0.5) / STRIDE - (k + 0.5)])
+        l_off = (off[0, :, k, j] - off_t).abs().sum()
+        l_scale = (log2s[0, k, j] - float(b["log2_scale"][i])).abs()
+        losses.append(focal + l_off + 2.0 * l_scale)
+        hits.append(float(int(heat[0].argmax()) == k * w + j or _near(heat[0], k, j)))
+    loss = torch.stack(losses).mean()
+    return loss, {"loss": loss.item(), "peak_hit": float(np.mean(hits))}
+
+
+def _near(heat: torch.Tensor, k: int, j: int) -> bool:
+    idx = int(heat.argmax())
+    return abs(idx // heat.shape[1] - k) <= 1 and abs(idx % heat.shape[1] - j) <= 1
+
+
+def selector_loss(model: Cas6D, b: dict):
+    q = _chw(b["query"])
+    bsz, n, r = b["supports"].shape[:3]
+    q8 = model.features(q)[0]
+    s8 = _group_features(model, b, (n, r))
+    logits, residual = model.selector(q8, s8, torch.from_numpy(b["view_dirs"]).float())
+    tv = torch.from_numpy(b["target_view"])
+    tr = torch.from_numpy(b["target_rot"])
+    flat_t = tv * r + tr
+    ce = F.cross_entropy(logits.reshape(bsz, -1), flat_t)
+    res = residual.reshape(bsz, -1)[torch.arange(bsz), flat_t]
+    l_res = (res - torch.from_numpy(b["target_residual"])).abs().mean()
+    loss = ce + 2.0 * l_res
+    view_rank = logits.amax(2).argsort(1, descending=True)
+    top1 = (view_rank[:, 0] == tv).float().mean()
+    top3 = (view_rank[:, :3] == tv[:, None]).any(1).float().mean()
+    return loss, {"loss": loss.item(), "top1": float(top1), "top3": float(top3),
+                  "res_err_deg": float(np.degrees(l_res.item()))}
+
+
+def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None):
+    cfg = model.cfg.refiner
+    bsz, v = b["supports"].shape[:2]
+    q = _chw(b["query"])
+    sup = _chw(b["supports"].reshape(-1, *b["supports"].shape[2:]))
+    maps = model.features(torch.cat([q, sup]))
+    q_maps = [m[:bsz] for m in maps]
+    s_maps = [m[bsz:].reshape(bsz, v, *m.shape[1:]) for m in maps]
+    pts = points if points is not None else torch.from_numpy(cube_points(4)).float()
+    poses = [p for p in b["pose_init"]]
+    total, stats = 0.0, {}
+    for s, stage in enumerate(model.refiner.stages):
+        inputs = [stage_inputs(poses[i], b["query_K"][i], b["support_K"][i],
+                               b["support_poses"][i], stage.n, CROP_SIZE) for i in range(bsz)]
+        qg = torch.from_numpy(np.stack([x.query_grid for x in inputs]))
+        sg = torch.from_numpy(np.stack([x.support_grid for x in inputs]))
+        residual, logits, conf = stage(q_maps[s], s_maps[s], qg, sg)
+        pose_stage = torch.from_numpy(np.stack([x.pose_stage for x in inputs])).float()
+        K_stage = torch.from_numpy(np.stack([x.camera.K for x in inputs])).float()
+        target = torch.from_numpy(np.stack([x.target(b["pose_gt"][i])
+                                            for i, x in enumerate(inputs)])).float()
+        true_stage = apply_residual(pose_stage.double(), target.double(), K_stage.double()).float()
+        pred = apply_residual(pose_stage, residual, K_stage)
+        l_pts = point_loss(pred, true_stage, pts)
+        loss = cfg.stage_weights[s] * l_pts
+        if cfg.head == "bins":
+            clipped = torch.maximum(torch.minimum(target, stage.ranges), -stage.ranges)
+            ce = F.cross_entropy(logits.reshape(-1, stage.bins),
+                                 bin_targets(clipped, stage.centres).reshape(-1))
+            loss = loss + cfg.ce_weight * ce
+        with torch.no_grad():
+            dist = _point_dist(pred, true_stage, pts)
+            before = _point_dist(pose_stage, true_stage, pts)
+        conf_t = (dist < CONF_THRESHOLD).float()
+        loss = loss + 0.1 * F.binary_cross_entropy_with_logits(conf, conf_t)
+        total = total + loss
+        stats[f"s{s + 1}_before"] = float(before.median())
+        stats[f"s{s + 1}_after"] = float(dist.median())
+        res_np = residual.detach().double().numpy()
+        poses = [x.apply(res_np[i]) for i, x in enumerate(inputs)]
+    stats["loss"] = total.item()
+    return total, stats
+
+
+def _point_dist(a: torch.Tensor, b: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    pa = pts @ a[:, :, :3].transpose(1, 2) + a[:, None, :, 3]
+    pb = pts @ b[:, :, :3].transpose(1, 2) + b[:, None, :, 3]
+    return (pa - pb).norm(dim=-1).mean(1)
+
+
+OBJECTIVES = {"detector": detector_loss, "selector": selector_loss, "refiner": refiner_loss}

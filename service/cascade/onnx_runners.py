@@ -1,0 +1,70 @@
+"""onnxruntime implementation of `StageRunners`: one session per exported stage.
+
+Sessions are created once per process with explicit threading; with several
+workers sharing cores, spinning is turned off so idle threads do not steal
+them.  The optimised graphs are cached on disk beside a settable directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from .manifest import ModelManifest
+
+
+def session_options(threads: int | None, spinning: bool, cache: Path | None,
+                    name: str) -> ort.SessionOptions:
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.inter_op_num_threads = 1
+    if threads:
+        so.intra_op_num_threads = int(threads)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        so.optimized_model_filepath = str(cache / f"{name}.opt.onnx")
+    return so
+
+
+class OnnxRunners:
+    def __init__(self, manifest: ModelManifest, *, threads: int | None = None,
+                 spinning: bool = True, cache_dir: str | Path | None = None):
+        self.manifest = manifest
+        self.refiner_sizes = manifest.refiner_sizes
+        cache = Path(cache_dir) if cache_dir else None
+        names = ["features", "detector", "selector", *manifest.refiner_stage_names()]
+        self.sessions = {}
+        for n in names:
+            path = manifest.stage_path(n)
+            cached = cache / f"{n}.opt.onnx" if cache else None
+            if cached is not None and cached.is_file() and cached.stat().st_mtime >= \
+                    path.stat().st_mtime:
+                src, opts = cached, session_options(threads, spinning, None, n)
+                opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+            else:
+                src, opts = path, session_options(threads, spinning, cache, n)
+            self.sessions[n] = ort.InferenceSession(str(src), opts,
+                                                    providers=["CPUExecutionProvider"])
+        self._inputs = {n: [i.name for i in s.get_inputs()] for n, s in self.sessions.items()}
+
+    def _run(self, name: str, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        feeds = {k: np.ascontiguousarray(a, dtype=np.float32)
+                 for k, a in zip(self._inputs[name], arrays, strict=True)}
+        return tuple(self.sessions[name].run(None, feeds))
+
+    def features(self, images):
+        return self._run("features", images)
+
+    def detect(self, query_f8, support_f8):
+        return self._run("detector", query_f8, support_f8)
+
+    def select(self, query_f8, support_f8, view_dirs):
+        return self._run("selector", query_f8, support_f8, view_dirs)
+
+    def refine(self, stage, query_map, support_maps, query_grid, support_grid):
+        return self._run(f"refiner_stage{stage + 1}", query_map, support_maps, query_grid,
+                         support_grid)

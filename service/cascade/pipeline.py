@@ -1,0 +1,230 @@
+"""Query path: detector -> selector top-K -> K candidates through the refiner stages -> best.
+
+All geometry comes from `service.geometry`; the networks are reached only
+through `StageRunners`, so this file is the single orchestration for the
+onnxruntime service and the PyTorch evaluation alike.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import (
+    CROP_FILL,
+    CropWarp,
+    camera_center,
+    initial_pose,
+    inplane_angle,
+    object_crop,
+    ray_crop,
+)
+from ..geometry.cascade import (
+    pose_residual,
+    pose_update,
+    sampling_grid,
+    stage_camera,
+    volume_points,
+)
+from .config import CascadeConfig
+from .prepare import PreparedSupport, to_chw
+from .runners import StageRunners
+
+
+@dataclass
+class StageInputs:
+    """One candidate's refiner-stage input grids and the stage camera they live in."""
+
+    camera: CropWarp  # query crop camera -> stage camera
+    pose_stage: np.ndarray  # current pose in the stage camera
+    query_grid: np.ndarray  # (n³, 2)
+    support_grid: np.ndarray  # (V, n³, 2)
+
+    def apply(self, residual: np.ndarray) -> np.ndarray:
+        """The pose (query crop camera) after this stage's predicted residual."""
+        return self.camera.pose_from_crop(pose_update(self.pose_stage, residual, self.camera.K))
+
+    def target(self, pose_true_crop: np.ndarray) -> np.ndarray:
+        """The residual that moves the current pose onto the true one (training target)."""
+        return pose_residual(self.pose_stage, self.camera.pose_to_crop(pose_true_crop),
+                             self.camera.K)
+
+
+def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_poses, n: int,
+                 size: int) -> StageInputs:
+    """Grids of the stage cube (n³ cells about the current pose) in the query crop and supports.
+
+    `pose_crop` is the current normalised pose in the query crop camera;
+    `support_poses` are normalised poses in each support crop camera.
+    """
+    cam = stage_camera(K_crop, pose_crop, size)
+    pose_stage = cam.pose_to_crop(pose_crop)
+    pts = volume_points(pose_stage, n)
+    return StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
+                       np.stack([sampling_grid(pts, k, p, size)
+                                 for k, p in zip(support_K, support_poses, strict=True)]))
+
+
+@dataclass
+class Detection:
+    center: np.ndarray  # (2,) pixels in the query
+    scale: float  # object diameter in px / (fill * crop size)
+    score: float  # sigmoid of the heat-map peak
+
+    def box(self, crop_size: int) -> np.ndarray:
+        half = 0.5 * self.scale * CROP_FILL * crop_size
+        return np.concatenate([self.center - half, self.center + half])
+
+
+@dataclass
+class Candidate:
+    view: int
+    angle: float
+    select_logit: float
+    pose: np.ndarray  # normalised object -> query camera
+    stage_poses: list
+    confidence: float = float("nan")
+
+
+def _sigmoid(x: float) -> float:
+    return float(1.0 / (1.0 + np.exp(-x)))
+
+
+def resize_for_detection(image: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
+    """Resize so the long side is `max_side`, then pad to multiples of 32; returns the factor."""
+    h, w = image.shape[:2]
+    a = max_side / max(h, w)
+    nh, nw = max(1, round(h * a)), max(1, round(w * a))
+    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA if a < 1 else cv2.INTER_LINEAR)
+    ph, pw = -nh % 32, -nw % 32
+    return np.pad(small, ((0, ph), (0, pw), (0, 0))), a
+
+
+def decode_detection(heat: np.ndarray, log2_scale: np.ndarray, offset: np.ndarray,
+                     factor: float, stride: int = 8) -> Detection:
+    """Argmax cell -> centre (sub-cell offset in cells), scale and score in the original image."""
+    h = heat[0]
+    i, j = np.unravel_index(int(np.argmax(h)), h.shape)
+    u = stride * (j + 0.5 + offset[0, 0, i, j]) - 0.5
+    v = stride * (i + 0.5 + offset[0, 1, i, j]) - 0.5
+    center = (np.array([u, v]) + 0.5) / factor - 0.5
+    return Detection(center, float(2.0 ** log2_scale[0, i, j]) / factor, _sigmoid(h[i, j]))
+
+
+class CascadePipeline:
+    def __init__(self, runners: StageRunners, cfg: CascadeConfig | None = None):
+        self.runners = runners
+        self.cfg = cfg or CascadeConfig()
+
+    # ---- stages ----
+    def detect(self, prep: PreparedSupport, image: np.ndarray) -> Detection:
+        kernels = prep.rot_f8[prep.order[: self.cfg.detector_supports], self._upright(prep)]
+        best = None
+        for side in self.cfg.detect_max_sides:
+            small, a = resize_for_detection(image, side)
+            f8 = self.runners.features(to_chw(small[None]))[0]
+            det = decode_detection(*self.runners.detect(f8, kernels), a)
+            if best is None or det.score > best.score:
+                best = det
+        return best
+
+    def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
+               top_k: int) -> list[Candidate]:
+        size = self.cfg.crop_size
+        crop = ray_crop(K, det.center, det.scale, size=size).warp(image)
+        f8 = self.runners.features(to_chw(crop[None]))[0]
+        logits, residual = self.runners.select(f8, prep.rot_f8[None], prep.view_dirs[None])
+        logits, residual = logits[0], residual[0]
+        best_rot = logits.argmax(1)
+        view_score = logits.max(1)
+        out = []
+        for v in np.argsort(-view_score)[:top_k]:
+            r = best_rot[v]
+            angle = float(prep.rotations[r] + residual[v, r])
+            pose = initial_pose(K, det.center, det.scale, prep.crop_pose[v], prep.crop_K[v], angle,
+                                size=size)
+            out.append(Candidate(int(v), angle, float(view_score[v]), pose, [pose]))
+        return out
+
+    def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
+               cands: list[Candidate], stages: int) -> None:
+        size, n_sup = self.cfg.crop_size, self.cfg.refiner_supports
+        q_warps = [object_crop(K, c.pose, size=size) for c in cands]
+        q_imgs = np.stack([w.warp(image) for w in q_warps])
+        q_maps = self.runners.features(to_chw(q_imgs))
+        poses = [w.pose_to_crop(c.pose) for w, c in zip(q_warps, cands, strict=True)]
+        # support crops turned to each candidate's in-plane orientation
+        crops = prep.crops
+        views, s_Ks, s_poses, s_imgs = [], [], [], []
+        for pose_c, c in zip(poses, cands, strict=True):
+            cdir = camera_center(c.pose)
+            near = np.argsort(-(prep.view_dirs @ (cdir / np.linalg.norm(cdir))))[:n_sup]
+            vk, pk, ik = [], [], []
+            for j in near:
+                angle = inplane_angle(prep.crop_pose[j][:, :3], pose_c[:, :3])
+                if self.cfg.align != "exact":
+                    angle = float(prep.rotations[np.argmin(np.abs(prep.rotations - angle))])
+                img, kk, pp = crops.turned(j, angle, size)
+                vk.append(kk)
+                pk.append(pp)
+                ik.append(img)
+            views.append(near)
+            s_Ks.append(vk)
+            s_poses.append(pk)
+            s_imgs.append(np.stack(ik))
+        s_maps = self.runners.features(to_chw(np.concatenate(s_imgs)))
+        k = len(cands)
+        for s in range(stages):
+            n = self.runners.refiner_sizes[s]
+            inputs = [stage_inputs(poses[i], q_warps[i].K, s_Ks[i], s_poses[i], n, size)
+                      for i in range(k)]
+            q_grid = np.stack([x.query_grid for x in inputs])
+            s_grid = np.stack([x.support_grid for x in inputs])
+            sm = s_maps[s]
+            sm = sm.reshape(k, n_sup, *sm.shape[1:])
+            residual, _, conf = self.runners.refine(s, q_maps[s], sm, q_grid, s_grid)
+            for i, x in enumerate(inputs):
+                poses[i] = x.apply(residual[i])
+                cands[i].pose = q_warps[i].pose_from_crop(poses[i])
+                cands[i].stage_poses.append(cands[i].pose)
+                cands[i].confidence = _sigmoid(float(conf[i]))
+
+    # ---- whole query ----
+    def run(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, *,
+            top_k: int | None = None, stages: int | None = None,
+            prior_pose: np.ndarray | None = None) -> dict:
+        """Returns {'detection', 'candidates' (best first), 'timing_ms'}; poses normalised."""
+        t0 = time.perf_counter()
+        timing = {}
+        top_k = top_k or self.cfg.top_k
+        stages = self.cfg.stages if stages is None else stages
+        stages = min(stages, len(self.runners.refiner_sizes))
+        det = None
+        if prior_pose is None:
+            det = self.detect(prep, image)
+            timing["detector"] = _ms(t0)
+            t1 = time.perf_counter()
+            cands = self.select(prep, image, K, det, top_k)
+            timing["selector"] = _ms(t1)
+        else:
+            cands = [Candidate(-1, 0.0, float("nan"), np.asarray(prior_pose, float),
+                               [np.asarray(prior_pose, float)])]
+        t2 = time.perf_counter()
+        if stages > 0:
+            self.refine(prep, image, K, cands, stages)
+        timing["refiner"] = _ms(t2)
+        if stages > 0:
+            cands.sort(key=lambda c: -c.confidence)
+        timing["total"] = _ms(t0)
+        return {"detection": det, "candidates": cands, "timing_ms": timing}
+
+    @staticmethod
+    def _upright(prep: PreparedSupport) -> int:
+        return int(np.argmin(np.abs(prep.rotations)))
+
+
+def _ms(t: float) -> float:
+    return (time.perf_counter() - t) * 1000.0

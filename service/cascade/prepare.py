@@ -1,0 +1,132 @@
+"""Per-object support preprocessing, done once at upload and kept in memory and on disk.
+
+Each support view is stored as a *wide* upright look-at crop (√2 × the crop
+size, same focal) so crops turned to any in-plane angle can be cut from it
+later without the full photo; the selector's rotated crops and the detector
+kernels are computed here once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import CROP_FILL, ObjectFrame, camera_center, object_crop, sub_crop
+from ..geometry.sampling import farthest_point_sampling
+from ..support import SupportSet
+from .config import CascadeConfig
+from .runners import StageRunners
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class PreparedSupport:
+    center: np.ndarray  # object frame (user units)
+    diameter: float
+    up: np.ndarray
+    order: np.ndarray  # (N,) FPS order of views over viewing directions
+    wide_crops: np.ndarray  # (N, W, W, 3) uint8 upright crops, focal = crop focal
+    wide_K: np.ndarray  # (N, 3, 3)
+    crop_K: np.ndarray  # (N, 3, 3) intrinsics of the upright crop_size² crop
+    crop_pose: np.ndarray  # (N, 3, 4) normalised object -> upright crop camera
+    view_dirs: np.ndarray  # (N, 3) unit camera directions, normalised object frame
+    rot_f8: np.ndarray  # (N, R, C, 16, 16) selector features of the rotated crops
+    rotations: np.ndarray  # (R,) radians
+
+    @property
+    def crops(self) -> SupportCrops:
+        return SupportCrops(self.wide_crops, self.wide_K, self.crop_K, self.crop_pose,
+                            self.view_dirs)
+
+    @property
+    def frame(self) -> ObjectFrame:
+        return ObjectFrame(self.center, float(self.diameter), self.up)
+
+    def save(self, path: str | Path) -> None:
+        arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+        np.savez(path, format_version=FORMAT_VERSION, **arrays)
+
+    @staticmethod
+    def load(path: str | Path) -> PreparedSupport:
+        with np.load(path) as z:
+            if int(z["format_version"]) != FORMAT_VERSION:
+                raise ValueError(f"prepared support format {int(z['format_version'])} is not "
+                                 f"{FORMAT_VERSION}; prepare the object again")
+            data = {f.name: z[f.name] for f in fields(PreparedSupport)}
+        data["diameter"] = float(data["diameter"])
+        return PreparedSupport(**data)
+
+
+def wide_size(crop_size: int) -> int:
+    return int(math.ceil(crop_size * math.sqrt(2) / 2)) * 2
+
+
+@dataclass
+class SupportCrops:
+    """Look-at crops of posed support views, the geometry part of `PreparedSupport`."""
+
+    wide_crops: np.ndarray  # (N, W, W, 3) uint8
+    wide_K: np.ndarray  # (N, 3, 3)
+    crop_K: np.ndarray  # (N, 3, 3) upright crop_size² crop
+    crop_pose: np.ndarray  # (N, 3, 4) normalised object -> crop camera
+    view_dirs: np.ndarray  # (N, 3) float32
+
+    def turned(self, i: int, angle: float, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(image, K, pose) of view i's crop turned in-plane by `angle` (radians)."""
+        w = sub_crop(self.wide_K[i], angle, size)
+        return w.warp(self.wide_crops[i]), w.K, w.pose_to_crop(self.crop_pose[i])
+
+
+def support_crops(images, Ks, poses_n, up: np.ndarray, size: int) -> SupportCrops:
+    """Wide upright crops of views given by normalised poses (the service and training path)."""
+    wide = wide_size(size)
+    wide_crops, wide_K, crop_K, crop_pose, dirs = [], [], [], [], []
+    for img, K, pose_n in zip(images, Ks, poses_n, strict=True):
+        warp = object_crop(K, pose_n, up=up, size=wide, fill=CROP_FILL * size / wide)
+        wide_crops.append(warp.warp(img))
+        wide_K.append(warp.K)
+        crop_K.append(sub_crop(warp.K, 0.0, size).K)
+        crop_pose.append(warp.pose_to_crop(pose_n))
+        c = camera_center(pose_n)
+        dirs.append(c / np.linalg.norm(c))
+    return SupportCrops(np.stack(wide_crops), np.stack(wide_K), np.stack(crop_K),
+                        np.stack(crop_pose), np.stack(dirs).astype(np.float32))
+
+
+def rotated_crops(crops: SupportCrops, rotations, size: int) -> np.ndarray:
+    """(N, R, size, size, 3) uint8: every view turned by every selector rotation."""
+    return np.stack([[crops.turned(i, a, size)[0] for a in rotations]
+                     for i in range(len(crops.wide_crops))])
+
+
+def prepare_support(support: SupportSet, runners: StageRunners,
+                    cfg: CascadeConfig | None = None) -> PreparedSupport:
+    cfg = cfg or CascadeConfig()
+    frame = support.frame
+    size = cfg.crop_size
+    rotations = np.radians(np.asarray(cfg.rotations_deg, float))
+    crops = support_crops([v.image for v in support.views], [v.K for v in support.views],
+                          support.normalised_poses(), frame.up, size)
+    rot_images = rotated_crops(crops, rotations, size)
+    n, r = rot_images.shape[:2]
+    f8 = batched_f8(runners, rot_images.reshape(n * r, size, size, 3))
+    return PreparedSupport(
+        center=frame.center, diameter=frame.diameter, up=frame.up,
+        order=farthest_point_sampling(crops.view_dirs, n), wide_crops=crops.wide_crops,
+        wide_K=crops.wide_K, crop_K=crops.crop_K, crop_pose=crops.crop_pose,
+        view_dirs=crops.view_dirs, rot_f8=f8.reshape(n, r, *f8.shape[1:]), rotations=rotations,
+    )
+
+
+def to_chw(images: np.ndarray) -> np.ndarray:
+    """(B,H,W,3) uint8 RGB -> (B,3,H,W) float32 0..255 (normalisation is inside the network)."""
+    return np.ascontiguousarray(np.asarray(images, np.float32).transpose(0, 3, 1, 2))
+
+
+def batched_f8(runners: StageRunners, images: np.ndarray, batch: int = 32) -> np.ndarray:
+    out = [runners.features(to_chw(images[i:i + batch]))[0] for i in range(0, len(images), batch)]
+    return np.concatenate(out).astype(np.float32)

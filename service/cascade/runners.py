@@ -1,0 +1,32 @@
+"""What the cascade needs from the networks: one method per exported stage.
+
+Every array is float32 NumPy; both the onnxruntime runners (service) and the
+torch runners (model_export) implement this, so the orchestration in
+`pipeline.py` exists once and the two back ends can be compared directly.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class StageRunners(Protocol):
+    refiner_sizes: tuple[int, ...]  # volume edge per stage
+
+    def features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps."""
+
+    def detect(self, query_f8: np.ndarray, support_f8: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(1,C,h,w), (N,C,16,16) -> heat logits (1,h,w), log2 scale (1,h,w), offset (1,2,h,w)."""
+
+    def select(self, query_f8: np.ndarray, support_f8: np.ndarray, view_dirs: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(1,C,16,16), (1,N,R,C,16,16), (1,N,3) -> logits (1,N,R), residual angles (1,N,R)."""
+
+    def refine(self, stage: int, query_map: np.ndarray, support_maps: np.ndarray,
+               query_grid: np.ndarray, support_grid: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(K,C,H,W), (K,V,C,H,W), (K,n³,2), (K,V,n³,2) -> residual (K,6), logits, conf (K,)."""

@@ -1,0 +1,99 @@
+"""The learned Cas6D pipeline as an estimator: onnxruntime stages (`cascade`).
+
+`CascadeEstimator` adapts `service.cascade.CascadePipeline` to the estimator
+interface for any runners; the PyTorch twin (`cascade-torch`, in
+`model_export`) only swaps the runners, so both share every line here.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from ..cascade import CascadeConfig, CascadePipeline, StageRunners, prepare_support
+from ..cascade.manifest import load_manifest
+from ..cascade.onnx_runners import OnnxRunners
+from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
+
+MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+_lock = threading.Lock()
+
+
+def model_dir() -> Path:
+    return Path(os.environ.get("CAS6D_MODEL_DIR", MODEL_DIR))
+
+
+@lru_cache(maxsize=4)
+def onnx_runners(path: str, threads: int | None, spinning: bool) -> OnnxRunners:
+    """One set of sessions per process (and per model directory / thread setting)."""
+    return OnnxRunners(load_manifest(path), threads=threads, spinning=spinning,
+                       cache_dir=os.environ.get("CAS6D_ORT_CACHE"))
+
+
+class CascadeEstimator(Estimator):
+    def __init__(self, support, options: EstimatorOptions | None = None):
+        super().__init__(support, options)
+        extra = self.options.extra
+        self.runners = self.make_runners()
+        base = CascadeConfig()
+        cfg = CascadeConfig(
+            top_k=self.options.top_k,
+            stages=len(self.runners.refiner_sizes) if self.options.stages is None
+            else int(self.options.stages),
+            detect_max_sides=tuple(extra.get("detect_max_sides", base.detect_max_sides)),
+            align=extra.get("align", base.align),
+            rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
+        )
+        self.pipeline = CascadePipeline(self.runners, cfg)
+        self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
+
+    def make_runners(self) -> StageRunners:
+        raise NotImplementedError
+
+    def rotations_deg(self) -> tuple[float, ...]:
+        return CascadeConfig().rotations_deg
+
+    def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
+        frame = self.prepared.frame
+        prior = self.options.extra.get("prior_pose")
+        prior_n = None if prior is None else frame.normalise_pose(np.asarray(prior, float))
+        out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
+                                top_k=self.options.top_k, stages=self.options.stages,
+                                prior_pose=prior_n)
+        cands = out["candidates"]
+        best = cands[0]
+        det = out["detection"]
+        score = best.confidence if np.isfinite(best.confidence) else (
+            det.score if det is not None else 0.0)
+        return PoseEstimate(
+            pose=frame.denormalise_pose(best.pose),
+            score=float(score),
+            box=None if det is None else det.box(self.pipeline.cfg.crop_size),
+            candidates=[Candidate(frame.denormalise_pose(c.pose),
+                                  float(c.confidence if np.isfinite(c.confidence)
+                                        else c.select_logit), c.view) for c in cands],
+            timing_ms=out["timing_ms"],
+            stage_poses=[frame.denormalise_pose(p) for p in best.stage_poses],
+        )
+
+
+@register("cascade")
+class OnnxCascadeEstimator(CascadeEstimator):
+    @classmethod
+    def check_ready(cls) -> None:
+        """Load (and verify) the bundled models; raises with the reason when they are unusable."""
+        with _lock:
+            onnx_runners(str(model_dir()), None, True)
+
+    def make_runners(self) -> StageRunners:
+        threads = self.options.extra.get("threads")
+        with _lock:
+            return onnx_runners(str(model_dir()), threads, bool(
+                self.options.extra.get("spinning", True)))
+
+    def rotations_deg(self) -> tuple[float, ...]:
+        return self.runners.manifest.rotations_deg

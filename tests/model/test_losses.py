@@ -1,0 +1,51 @@
+"""The differentiable pose update used in training equals the service's NumPy one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_export.nets.losses import apply_residual, axis_angle_to_matrix, bin_targets, point_loss  # noqa: E402
+from service import geometry as g  # noqa: E402
+from service.geometry.cascade import pose_update  # noqa: E402
+
+
+def test_apply_residual_matches_numpy():
+    rng = np.random.default_rng(0)
+    poses, res, Ks, expected = [], [], [], []
+    for _ in range(16):
+        K = g.crop_intrinsics(rng.uniform(200, 800))
+        pose = g.make_pose(g.random_rotation(rng), [0, 0, rng.uniform(3, 10)])
+        r = np.concatenate(
+            [rng.normal(0, 0.3, 3), rng.uniform(-0.3, 0.3, 2), rng.uniform(-0.4, 0.4, 1)]
+        )
+        poses.append(pose), res.append(r), Ks.append(K), expected.append(pose_update(pose, r, K))
+    out = apply_residual(
+        torch.tensor(np.stack(poses)), torch.tensor(np.stack(res)), torch.tensor(np.stack(Ks))
+    )
+    np.testing.assert_allclose(out.numpy(), np.stack(expected), atol=1e-9)
+
+
+def test_axis_angle_near_zero_and_gradients():
+    v = torch.tensor(
+        [[0.0, 0.0, 0.0], [1e-8, 0, 0], [0.3, -0.2, 0.1]], dtype=torch.float64, requires_grad=True
+    )
+    R = axis_angle_to_matrix(v)
+    np.testing.assert_allclose(
+        R[2].detach().numpy(), g.axis_angle_to_matrix([0.3, -0.2, 0.1]), atol=1e-12
+    )
+    R.sum().backward()
+    assert torch.isfinite(v.grad).all()
+
+
+def test_point_loss_and_bins():
+    pose = torch.tensor(g.make_pose(np.eye(3), [0, 0, 5.0]))[None]
+    moved = pose.clone()
+    moved[0, 0, 3] += 0.5
+    pts = torch.randn(100, 3, dtype=torch.float64)
+    assert point_loss(moved, pose, pts).item() == pytest.approx(0.5)
+    centres = torch.linspace(-1, 1, 5)[None].expand(6, 5)
+    idx = bin_targets(torch.tensor([[0.1, 0.6, -1.0, 2.0, -0.3, 0.0]]), centres)
+    assert idx.tolist() == [[2, 3, 0, 4, 1, 2]]
