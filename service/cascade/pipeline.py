@@ -164,7 +164,7 @@ class CascadePipeline:
             near = np.argsort(-(prep.view_dirs @ (cdir / np.linalg.norm(cdir))))[:n_sup]
             vk, pk, ik = [], [], []
             for j in near:
-                angle = inplane_angle(prep.crop_pose[j][:, :3], pose_c[:, :3])
+                angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
                 if self.cfg.align != "exact":
                     angle = float(prep.rotations[np.argmin(np.abs(prep.rotations - angle))])
                 img, kk, pp = crops.turned(j, angle, size)

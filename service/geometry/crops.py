@@ -175,13 +175,15 @@ def sub_crop(K_old: np.ndarray, angle: float, size: int = CROP_SIZE) -> CropWarp
     return CropWarp(K_new @ Rz @ np.linalg.inv(K_old), K_new, Rz, size)
 
 
-def inplane_angle(R_src: np.ndarray, R_dst: np.ndarray) -> float:
-    """Angle of the rotation about the optical axis that best turns view `R_src` into `R_dst`.
+def inplane_angle(R_query: np.ndarray, R_support: np.ndarray) -> float:
+    """Angle `a` (radians) with `R_query ≈ rot_z(a) · R_support` (least squares about z).
 
-    Both are object -> camera rotations; exact when the views share a viewing
-    direction, a least-squares fit of the 2x2 image-plane block otherwise.
+    Both are object -> crop-camera rotations.  This is the selector's target and
+    the refiner's support alignment in the convention of `initial_pose`: the
+    query crop looks like the support crop `.rotated(a)`.  Exact when the two
+    views share a viewing direction.
     """
-    M = np.asarray(R_dst, float) @ np.asarray(R_src, float).T
+    M = np.asarray(R_query, float) @ np.asarray(R_support, float).T
     return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
 
 

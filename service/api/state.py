@@ -1,0 +1,208 @@
+"""The per-process service state shared by the routes (`request.app.state.svc`)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..estimators import EstimatorOptions, available, build_estimator
+from ..geometry import camera_centers, farthest_point_sampling
+from ..settings import Settings
+from ..store import ObjectRecord, ObjectStore, open_store
+from ..support import Manifest, SupportSet, support_set_from_manifest
+from .inputs import InputError, check_principal_point, decode_checked
+from .metrics import Metrics
+from .problems import ApiProblem
+from .runtime import EstimatorCache, Prepared, WorkQueue
+
+log = logging.getLogger("service.api")
+
+MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+
+
+def model_manifest_path() -> Path:
+    """service/models/manifest.json, or $CAS6D_MODEL_DIR/manifest.json (as the cascade reads)."""
+    return Path(os.environ.get("CAS6D_MODEL_DIR", MODEL_DIR)) / "manifest.json"
+
+
+@dataclass
+class Service:
+    settings: Settings
+    store: ObjectStore | None = None
+    cache: EstimatorCache | None = None
+    queue: WorkQueue | None = None
+    metrics: Metrics = field(default_factory=Metrics)
+    estimator_error: str | None = None
+    estimators: list[str] = field(default_factory=list)
+
+    # ------------------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        s = self.settings
+        self.store = open_store(s.store_backend, s.store)
+        self.cache = EstimatorCache(s.estimator_cache_size)
+        self.queue = WorkQueue(s.threads, s.queue_size, s.retry_after_s)
+        self.load_estimators()
+        m = self.metrics
+        m.gauge("cas6d_objects_stored", "objects in the store", lambda: self.store.count())
+        m.gauge("cas6d_estimators_cached", "prepared estimators in memory", lambda: len(self.cache))
+        m.gauge("cas6d_estimator_cache_hits_total", "estimator cache hits",
+                lambda: self.cache.hits, "counter")
+        m.gauge("cas6d_estimator_cache_misses_total", "estimator cache misses (builds)",
+                lambda: self.cache.misses, "counter")
+        m.gauge("cas6d_work_in_flight", "CPU jobs running or queued", lambda: self.queue.in_flight)
+        m.gauge("cas6d_work_capacity", "CPU jobs admitted at once", lambda: self.queue.capacity)
+        m.gauge("cas6d_work_rejected_total", "requests refused with 503 (queue full)",
+                lambda: self.queue.rejected, "counter")
+        m.gauge("cas6d_uptime_seconds", "seconds since start", lambda: time.time() - m.started)
+
+    def stop(self) -> None:
+        if self.queue is not None:
+            self.queue.shutdown()
+        if self.store is not None:
+            self.store.close()
+
+    def load_estimators(self) -> None:
+        try:
+            for mod in self.settings.extra_modules():
+                importlib.import_module(mod)
+            self.estimators = available()
+        except Exception as exc:  # keep serving health/ready; /readyz says why
+            self.estimator_error = f"cannot load estimators: {type(exc).__name__}: {exc}"
+            log.error(self.estimator_error)
+            return
+        if self.settings.estimator not in self.estimators:
+            self.estimator_error = (f"estimator {self.settings.estimator!r} is not registered;"
+                                    f" available: {self.estimators}")
+            log.error(self.estimator_error)
+            return
+        self.check_estimator_ready()
+
+    def check_estimator_ready(self) -> str | None:
+        """Optional hook: an estimator class may define `check_ready()` (classmethod) that
+        raises when its models cannot be loaded; /readyz reports the reason."""
+        from ..estimators import estimator_class
+
+        cls = estimator_class(self.settings.estimator)
+        hook = getattr(cls, "check_ready", None)
+        if hook is None:
+            return None
+        try:
+            hook()
+        except Exception as exc:
+            self.estimator_error = (f"estimator {self.settings.estimator!r} not ready: "
+                                    f"{type(exc).__name__}: {exc}")
+            log.error(self.estimator_error)
+            return self.estimator_error
+        self.estimator_error = None
+        return None
+
+    @property
+    def estimator_name(self) -> str:
+        return self.settings.estimator
+
+    # ------------------------------------------------------------------------- objects
+    def decode_support(self, manifest: Manifest, images: dict[str, bytes]
+                       ) -> tuple[SupportSet, list[tuple[int, int]]]:
+        """Decode and check every support image; all problems at once as one 422."""
+        s = self.settings
+        errors: list[tuple[str, str]] = []
+        decoded: dict[str, np.ndarray] = {}
+        sizes: list[tuple[int, int]] = []
+        for i, v in enumerate(manifest.views):
+            field_ = f"images[{v.image}]"
+            try:
+                img = decode_checked(images[v.image], field_, s.max_image_pixels)
+                h, w = img.shape[:2]
+                check_principal_point(v.K, w, h, s.principal_point_tolerance,
+                                      f"manifest.views[{i}].K")
+            except InputError as exc:
+                errors.append((exc.field, exc.message))
+                continue
+            decoded[v.image] = img
+            sizes.append((w, h))
+        if errors:
+            raise ApiProblem(422, f"{len(errors)} support image(s) failed the checks", errors)
+        return support_set_from_manifest(manifest, decoded), sizes
+
+    def prepare(self, support: SupportSet, trigger: str) -> Prepared:
+        """Build the configured estimator; failures -> 422 (the support set is unusable)."""
+        if self.estimator_error:
+            raise ApiProblem(503, self.estimator_error, [("estimator", self.estimator_error)],
+                             slug="not-ready", title="Service not ready",
+                             headers={"Retry-After": str(self.settings.retry_after_s)})
+        t0 = time.perf_counter()
+        try:
+            est = build_estimator(self.estimator_name, support,
+                                  EstimatorOptions(top_k=self.settings.default_top_k))
+        except (KeyError, ImportError) as exc:
+            raise ApiProblem(503, f"estimator unavailable: {exc}", [("estimator", str(exc))],
+                             slug="not-ready", title="Service not ready") from exc
+        except MemoryError:
+            raise
+        except Exception as exc:
+            msg = f"the {self.estimator_name} estimator cannot use this support set: {exc}"
+            raise ApiProblem(422, msg, [("manifest.views", msg)],
+                             slug="unusable-support-set", title="Unusable support set") from exc
+        ms = (time.perf_counter() - t0) * 1000.0
+        self.metrics.builds.observe(ms / 1000.0, trigger)
+        return Prepared(est, ms)
+
+    @staticmethod
+    def support_data(support: SupportSet, sizes: list[tuple[int, int]]) -> dict:
+        cams = camera_centers([v.pose for v in support.views], support.frame)
+        return {
+            "frame": {"center": support.frame.center.tolist(),
+                      "diameter": support.frame.diameter, "up": support.frame.up.tolist()},
+            "fps_order": farthest_point_sampling(cams, len(cams)).tolist(),
+            "image_sizes": [list(s) for s in sizes],
+        }
+
+    def prepared_for(self, record: ObjectRecord) -> tuple[Prepared, bool]:
+        """The cached estimator of this object version, built from the store on a miss."""
+
+        def build() -> Prepared:
+            stored = self.store.load(record.id)
+            manifest = Manifest.model_validate(stored.manifest)
+            support, _ = self.decode_support(manifest, stored.images)
+            return self.prepare(support, "lazy")
+
+        return self.cache.get_or_build((record.id, record.version), build)
+
+    def model_versions(self) -> tuple[dict[str, str | None] | None, str | None]:
+        path = model_manifest_path()
+        if not path.is_file():
+            return None, None
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            log.warning("unreadable model manifest %s: %s", path, exc)
+            return None, None
+        if not isinstance(doc, dict):
+            return None, None
+        models = next((doc[k] for k in ("files", "models", "stages") if k in doc), None)
+        out: dict[str, str | None] = {}
+        if isinstance(models, dict):
+            for k, v in models.items():
+                out[str(k)] = _version_of(v)
+        elif isinstance(models, list):
+            for i, v in enumerate(models):
+                name = v.get("name", f"model{i}") if isinstance(v, dict) else f"model{i}"
+                out[str(name)] = _version_of(v)
+        top = doc.get("model_version", doc.get("version"))
+        return out, None if top is None else str(top)
+
+
+def _version_of(v) -> str | None:
+    if isinstance(v, dict):
+        for key in ("version", "sha256", "checksum"):
+            if v.get(key) is not None:
+                return str(v[key])
+        return None
+    return None if v is None else str(v)

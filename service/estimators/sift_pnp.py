@@ -1,0 +1,444 @@
+"""SIFT + PnP (OnePose-style, classical): triangulate a sparse model from the posed supports.
+
+Prepare (per object, normalised frame):
+
+1. SIFT keypoints (RootSIFT descriptors, low contrast threshold) on every
+   support image, restricted to a disk around the projected object sphere.
+2. Each support view is matched with its nearest views by viewing direction
+   (up to `neighbours`, within `max_pair_angle_deg`) by *guided* matching: the
+   known relative pose gives the epipolar geometry, and the mutual nearest
+   neighbour + ratio test run among epipolar-consistent candidates only.
+   Matches are chained into tracks (union-find); a track holding two
+   keypoints of one view falls back to its pairwise matches.
+3. Tracks are triangulated with all their observations (linear DLT on the
+   known projection matrices); observations that reproject badly are dropped,
+   and a point is kept when ≥ 2 observations remain, it lies inside the object
+   sphere and the rays meet at ≥ 2°.  Every observation's descriptor is kept,
+   labelled with its 3D point.
+
+Query: SIFT on the full image, FLANN nearest neighbours in the model's
+descriptors with a ratio test against the nearest descriptor of a *different*
+3D point (more than `same_point` away), RANSAC PnP (`cv2.solvePnPRansac`,
+AP3P) and Levenberg–Marquardt refinement on the inliers.  Fewer than
+`min_inliers` inliers -> no pose.  Score = inliers / (inliers + 20).
+
+On LM-O this is weak (few textured points on small objects, wide baselines
+between 16-32 supports), as published OnePose numbers on LM-O are.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from ..geometry import (
+    CROP_FILL,
+    CROP_SIZE,
+    apparent_scale,
+    camera_centers,
+    make_pose,
+    object_crop,
+    project_points,
+    ray_crop,
+)
+from ..support import SupportSet
+from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
+from .nearest_view import extent_corners, projected_box
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def _root_sift(desc: np.ndarray | None) -> np.ndarray:
+    if desc is None or len(desc) == 0:
+        return np.zeros((0, 128), np.float32)
+    d = desc.astype(np.float32)
+    d /= np.abs(d).sum(1, keepdims=True) + 1e-7
+    return np.sqrt(d)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def _fundamental(K1, P1, K2, P2) -> np.ndarray:
+    """F with x2ᵀ F x1 = 0 for poses P (object -> camera)."""
+    R = P2[:, :3] @ P1[:, :3].T
+    t = P2[:, 3] - R @ P1[:, 3]
+    return np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+
+
+def _sampson_matrix(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(n1,n2) squared Sampson distances (pixels²) of every pair of points under F."""
+    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
+    h2 = np.concatenate([x2, np.ones((len(x2), 1))], 1)
+    Fx1 = (h1 @ F.T).astype(np.float32)  # (n1,3) epipolar lines in image 2
+    Ftx2 = (h2 @ F).astype(np.float32)  # (n2,3) epipolar lines in image 1
+    num = np.square(Fx1 @ h2.T.astype(np.float32))  # (n1,n2)
+    den = (Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2)[:, None] + (Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)[None]
+    return num / np.maximum(den, 1e-12)
+
+
+def _guided_matches(d1: np.ndarray, d2: np.ndarray, epi: np.ndarray, ratio: float,
+                    max_dist: float) -> np.ndarray:
+    """(M,2) mutual nearest neighbours among epipolar-consistent pairs, with a ratio test.
+
+    `epi` (n1,n2) is True where a pair satisfies the known epipolar geometry;
+    the ratio test compares the best to the second-best *consistent* candidate,
+    which keeps many more correct matches than an unconstrained ratio test.
+    """
+    if len(d1) == 0 or len(d2) == 0:
+        return np.zeros((0, 2), int)
+    # Squared distances of unit descriptors; monotone in the distance, so the tests below
+    # compare squares (ratio²).
+    dist = np.where(epi, 2.0 - 2.0 * (d1 @ d2.T), np.float32(np.inf))
+    j1 = np.argmin(dist, 1)
+    rows = np.arange(len(d1))
+    best = dist[rows, j1]
+    if dist.shape[1] > 1:
+        second = np.partition(dist, 1, axis=1)[:, 1]
+    else:
+        second = np.full(len(d1), np.inf, np.float32)
+    i_back = np.argmin(dist, 0)
+    ok = (np.isfinite(best) & (best < max_dist ** 2) & (best < ratio ** 2 * second)
+          & (i_back[j1] == rows))
+    return np.stack([rows[ok], j1[ok]], 1)
+
+
+class _UnionFind:
+    def __init__(self, n: int) -> None:
+        self.parent = np.arange(n)
+
+    def find(self, a: int) -> int:
+        p = self.parent
+        root = a
+        while p[root] != root:
+            root = p[root]
+        while p[a] != root:
+            p[a], a = root, p[a]
+        return root
+
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[max(ra, rb)] = min(ra, rb)
+
+
+def _triangulate(Ps: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """Batched DLT: Ps (T,n,3,4) projection matrices, uvs (T,n,2) -> (T,3) points."""
+    rows = np.concatenate([uvs[..., 0:1] * Ps[..., 2, :] - Ps[..., 0, :],
+                           uvs[..., 1:2] * Ps[..., 2, :] - Ps[..., 1, :]], axis=1)  # (T,2n,4)
+    rows = rows / (np.linalg.norm(rows, axis=-1, keepdims=True) + 1e-12)
+    _, _, vt = np.linalg.svd(rows)
+    X = vt[:, -1, :]
+    return X[:, :3] / np.where(np.abs(X[:, 3:4]) < 1e-12, 1e-12, X[:, 3:4])
+
+
+@register("sift-pnp")
+class SiftPnPEstimator(Estimator):
+    """Sparse SIFT model triangulated from the support views, PnP on the query.
+
+    `options.extra` keys (optional, defaults tuned on LM-O): `neighbours` (10),
+    `max_pair_angle_deg` (70), `ratio` (support matching, 0.9), `max_desc_dist`
+    (RootSIFT distance, 0.7), `epipolar_px` (3), `reproj_px` (triangulation
+    gate, 4), `query_ratio` (0.8), `same_point` (normalised units, 0.05),
+    `ransac_px` (5), `ransac_iters` (3000), `min_inliers` (6), `contrast`
+    (SIFT contrast threshold, 0.02), `mask_margin` (1.15 x sphere radius).
+    """
+
+    def __init__(self, support: SupportSet, options: EstimatorOptions | None = None) -> None:
+        super().__init__(support, options)
+        t0 = time.perf_counter()
+        ex = self.options.extra
+        self.neighbours = int(ex.get("neighbours", 10))
+        self.max_pair_angle = np.radians(float(ex.get("max_pair_angle_deg", 70.0)))
+        self.ratio = float(ex.get("ratio", 0.9))
+        self.max_desc_dist = float(ex.get("max_desc_dist", 0.7))
+        self.query_ratio = float(ex.get("query_ratio", 0.8))
+        self.epipolar_px = float(ex.get("epipolar_px", 3.0))
+        self.reproj_px = float(ex.get("reproj_px", 4.0))
+        self.ransac_px = float(ex.get("ransac_px", 5.0))
+        self.min_inliers = int(ex.get("min_inliers", 6))
+        self.same_point = float(ex.get("same_point", 0.05))
+        self.mask_margin = float(ex.get("mask_margin", 1.15))
+        self.ransac_iters = int(ex.get("ransac_iters", 3000))
+        self.sift = cv2.SIFT_create(nfeatures=int(ex.get("query_features", 0)),
+                                    contrastThreshold=float(ex.get("contrast", 0.02)))
+        self.corners = extent_corners(support)
+        # Optional 2D detection first (OnePose runs a detector too): SIFT then runs on an
+        # upsampled look-at crop around the detected object instead of the full image.
+        self.crop_size = int(ex.get("crop_size", 320))
+        self.crop_fill = float(ex.get("crop_fill", 0.6))
+        self.detector = None
+        if ex.get("detector", "nearest-view") == "nearest-view":
+            from .nearest_view import NearestViewEstimator
+
+            self.detector = NearestViewEstimator(
+                support, EstimatorOptions(top_k=1, extra=dict(ex.get("detector_options", {}))))
+
+        # Support features: on a look-at crop of the object sphere (`support_crop` px, which
+        # upsamples small objects), triangulated in the crop cameras; 0 = native images.
+        self.support_crop = int(ex.get("support_crop", 256))
+        self.poses_n, self.Ks = [], []
+        self.kps: list[np.ndarray] = []
+        self.descs: list[np.ndarray] = []
+        for view, pose_n in zip(support.views, support.normalised_poses(), strict=True):
+            gray = _gray(view.image)
+            K = np.asarray(view.K, float)
+            if self.support_crop > 0 and float(np.linalg.norm(pose_n[:, 3])) > 1.0:
+                warp = object_crop(K, pose_n, size=self.support_crop,
+                                   fill=CROP_FILL / self.mask_margin)
+                crop = warp.warp(gray)
+                valid = cv2.erode(warp.warp(np.full(gray.shape, 255, np.uint8)),
+                                  np.ones((5, 5), np.uint8))
+                mask = np.zeros_like(valid)
+                half = self.support_crop // 2
+                cv2.circle(mask, (half, half), int(CROP_FILL * half), 255, -1)
+                kp, desc = self.sift.detectAndCompute(crop, mask & valid)
+                kp = np.array([k.pt for k in kp], float).reshape(-1, 2)
+                desc = _root_sift(desc)
+                K, pose_n = warp.K, warp.pose_to_crop(pose_n)
+            else:
+                kp, desc = self._features_in_sphere(gray, K, pose_n)
+            self.poses_n.append(pose_n)
+            self.Ks.append(K)
+            self.kps.append(kp)
+            self.descs.append(desc)
+        self._build_model()
+        self.build_ms = (time.perf_counter() - t0) * 1000.0
+
+    # -- model building -----------------------------------------------------------------------
+
+    def _features_in_sphere(self, gray: np.ndarray, K: np.ndarray, pose_n: np.ndarray):
+        """SIFT in a disk around the projected object sphere (run on that region only)."""
+        h, w = gray.shape[:2]
+        c = pose_n[:, 3]
+        d = float(np.linalg.norm(c))
+        if c[2] <= 1e-6 or d <= 1.0:
+            x0, y0, x1, y1 = 0, 0, w, h
+            mask = None
+        else:
+            uv = project_points(K, pose_n, np.zeros((1, 3)))[0]
+            f = float(np.sqrt(K[0, 0] * K[1, 1]))
+            r = f * self.mask_margin / np.sqrt(d * d - 1.0) * d / c[2]
+            pad = 16  # SIFT needs some context around the disk
+            x0, y0 = max(0, int(uv[0] - r) - pad), max(0, int(uv[1] - r) - pad)
+            x1, y1 = min(w, int(uv[0] + r) + pad + 1), min(h, int(uv[1] + r) + pad + 1)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            cv2.circle(mask, (int(round(uv[0])) - x0, int(round(uv[1])) - y0), int(np.ceil(r)),
+                       255, -1)
+        kp, desc = self.sift.detectAndCompute(np.ascontiguousarray(gray[y0:y1, x0:x1]), mask)
+        pts = np.array([k.pt for k in kp], float).reshape(-1, 2) + np.array([x0, y0], float)
+        return pts, _root_sift(desc)
+
+    def _pairs(self) -> list[tuple[int, int]]:
+        dirs = camera_centers(self.poses_n)
+        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        ang = np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0))
+        pairs = set()
+        for i in range(len(dirs)):
+            order = [j for j in np.argsort(ang[i]) if j != i][: self.neighbours]
+            for j in order:
+                if ang[i, j] <= self.max_pair_angle:
+                    pairs.add((min(i, j), max(i, j)))
+        return sorted(pairs)
+
+    def _build_model(self) -> None:
+        offsets = np.cumsum([0] + [len(k) for k in self.kps])
+        n_total = int(offsets[-1])
+        uf = _UnionFind(max(n_total, 1))
+        edges: list[tuple[int, int]] = []
+        Pm = [K @ P for K, P in zip(self.Ks, self.poses_n, strict=True)]
+        for i, j in self._pairs():
+            if len(self.kps[i]) == 0 or len(self.kps[j]) == 0:
+                continue
+            F = _fundamental(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
+            epi = _sampson_matrix(F, self.kps[i], self.kps[j]) < self.epipolar_px ** 2
+            m = _guided_matches(self.descs[i], self.descs[j], epi, self.ratio, self.max_desc_dist)
+            for a, b in m:
+                ka, kb = int(offsets[i] + a), int(offsets[j] + b)
+                uf.union(ka, kb)
+                edges.append((ka, kb))
+
+        view_of = np.repeat(np.arange(len(self.kps)), np.diff(offsets))
+        roots = np.array([uf.find(int(k)) for k in range(n_total)], int)
+        tracks: dict[int, list[int]] = {}
+        for k, r in enumerate(roots):
+            tracks.setdefault(int(r), []).append(k)
+        tracks_list = []
+        conflicted: set[int] = set()
+        for root, members in tracks.items():
+            if len(members) < 2:
+                continue
+            views = view_of[members]
+            if len(set(views.tolist())) != len(members):
+                # Two keypoints of one view in a track: some match is wrong.  Fall back to
+                # the track's pairwise matches, each verified on its own.
+                conflicted.add(root)
+                continue
+            tracks_list.append(np.asarray(members))
+        tracks_list += [np.asarray(e) for e in edges if int(roots[e[0]]) in conflicted]
+
+        points, obs_desc, obs_pid = [], [], []
+        all_uv = np.concatenate(self.kps) if n_total else np.zeros((0, 2))
+        all_desc = np.concatenate(self.descs) if n_total else np.zeros((0, 128), np.float32)
+        centres = camera_centers(self.poses_n)
+        by_len: dict[int, list[np.ndarray]] = {}
+        for t in tracks_list:
+            by_len.setdefault(len(t), []).append(t)
+        for _, group in sorted(by_len.items()):
+            for members in self._filter_tracks(np.stack(group), view_of, all_uv, Pm, centres):
+                pid = len(points)
+                points.append(members[0])
+                for k in members[1]:
+                    obs_desc.append(all_desc[k])
+                    obs_pid.append(pid)
+        self.points = np.asarray(points, float).reshape(-1, 3)
+        self.model_desc = np.asarray(obs_desc, np.float32).reshape(-1, 128)
+        self.model_pid = np.asarray(obs_pid, int)
+        # FLANN (randomised kd-trees) keeps query matching fast for models of many points.
+        self._matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+        if len(self.model_desc):
+            self._matcher.add([self.model_desc])
+            self._matcher.train()
+
+    def _filter_tracks(self, group: np.ndarray, view_of, all_uv, Pm, centres):
+        """Triangulate same-length tracks, gate by reprojection / sphere / baseline."""
+        out = []
+        Pm = np.asarray(Pm)
+        views = view_of[group]  # (T,n)
+        uvs = all_uv[group]  # (T,n,2)
+        X = _triangulate(Pm[views], uvs)
+        for t in range(len(group)):
+            members, vs, uv, x = group[t], views[t], uvs[t], X[t]
+            accepted = False
+            for _ in range(3):
+                P = Pm[vs]
+                cam = np.einsum("nij,j->ni", P[:, :, :3], x) + P[:, :, 3]
+                front = cam[:, 2] > 1e-6
+                err = np.full(len(vs), np.inf)
+                err[front] = np.linalg.norm(cam[front, :2] / cam[front, 2:3] - uv[front], axis=1)
+                keep = err < self.reproj_px
+                if keep.all():
+                    accepted = True
+                    break
+                if keep.sum() < 2:
+                    break
+                members, vs, uv = members[keep], vs[keep], uv[keep]
+                x = _triangulate(Pm[vs][None], uv[None])[0]
+            if not accepted or np.linalg.norm(x) > 1.0:
+                continue
+            rays = centres[vs] - x
+            rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+            cos = rays @ rays.T
+            if np.degrees(np.arccos(np.clip(cos.min(), -1, 1))) < 2.0:
+                continue
+            out.append((x, members))
+        return out
+
+    # -- query --------------------------------------------------------------------------------
+
+    def _match(self, qdesc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query index, 3D point id) pairs passing a ratio test across distinct points."""
+        if len(qdesc) == 0 or len(self.model_desc) < 2:
+            return np.zeros(0, int), np.zeros(0, int)
+        k = min(8, len(self.model_desc))
+        knn = self._matcher.knnMatch(qdesc, k=k)
+        qi, pi = [], []
+        for ms in knn:
+            if not ms:
+                continue
+            first = ms[0]
+            pid = self.model_pid[first.trainIdx]
+            x = self.points[pid]
+            # The second neighbour must be another physical point: the same point can be
+            # stored several times (observations, split tracks), a few cm apart.
+            second = next((m for m in ms[1:] if np.linalg.norm(
+                self.points[self.model_pid[m.trainIdx]] - x) > self.same_point), None)
+            if second is None or first.distance < self.query_ratio * second.distance:
+                qi.append(first.queryIdx)
+                pi.append(pid)
+        return np.asarray(qi, int), np.asarray(pi, int)
+
+    def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
+        K = np.asarray(K, float)
+        image = np.asarray(image)
+        gray = _gray(image)
+        timing: dict[str, float] = {}
+        warp = None
+        if self.detector is not None:
+            t = time.perf_counter()
+            det = self.detector.estimate(image, K)
+            timing["detect"] = (time.perf_counter() - t) * 1000.0
+            if det.pose is not None:
+                det_n = self.support.frame.normalise_pose(det.pose)
+                centre = project_points(K, det_n, np.zeros((1, 3)))[0]
+                diam_px = apparent_scale(K, det_n) * CROP_FILL * CROP_SIZE
+                warp = ray_crop(K, centre, diam_px / (self.crop_fill * self.crop_size),
+                                size=self.crop_size)
+
+        t = time.perf_counter()
+        if warp is None:
+            kp, desc = self.sift.detectAndCompute(gray, None)
+            K_use = K
+        else:
+            crop = warp.warp(gray)
+            valid = warp.warp(np.full(gray.shape, 255, np.uint8))
+            valid = cv2.erode(valid, np.ones((5, 5), np.uint8))
+            kp, desc = self.sift.detectAndCompute(crop, valid)
+            K_use = warp.K
+        quv = np.array([k.pt for k in kp], float).reshape(-1, 2)
+        qdesc = _root_sift(desc)
+        timing["features"] = (time.perf_counter() - t) * 1000.0
+
+        t = time.perf_counter()
+        qi, pi = self._match(qdesc)
+        timing["match"] = (time.perf_counter() - t) * 1000.0
+
+        t = time.perf_counter()
+        pose_n, n_inl = self._pnp(self.points[pi], quv[qi], K_use)
+        if pose_n is not None and warp is not None:
+            pose_n = warp.pose_from_crop(pose_n)
+        timing["pnp"] = (time.perf_counter() - t) * 1000.0
+        timing["total"] = sum(timing.values())
+        score = n_inl / (n_inl + 20.0)
+        if pose_n is None:
+            return PoseEstimate(None, score, timing_ms=timing)
+        pose = self.support.frame.denormalise_pose(pose_n)
+        box = projected_box(K, pose_n, self.corners)
+        return PoseEstimate(pose, score, box, [Candidate(pose, score)], timing, [pose])
+
+    def _pnp(self, X: np.ndarray, uv: np.ndarray, K: np.ndarray):
+        if len(X) < max(self.min_inliers, 4):
+            return None, 0
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X.astype(np.float64), uv.astype(np.float64), K, None,
+            iterationsCount=self.ransac_iters, reprojectionError=self.ransac_px,
+            confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
+        if not ok or inl is None or len(inl) < self.min_inliers:
+            return None, 0 if inl is None else len(inl)
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl].astype(np.float64), uv[inl].astype(np.float64),
+                                          K, None, rvec, tvec)
+        # Re-collect inliers under the refined pose, refine once more.
+        R = cv2.Rodrigues(rvec)[0]
+        pose = make_pose(R, tvec.ravel())
+        cam = X @ R.T + tvec.ravel()
+        err = np.full(len(X), np.inf)
+        front = cam[:, 2] > 1e-6
+        err[front] = np.linalg.norm(project_points(K, pose, X[front]) - uv[front], axis=1)
+        inl2 = np.flatnonzero(err < self.ransac_px)
+        if len(inl2) >= self.min_inliers:
+            rvec, tvec = cv2.solvePnPRefineLM(X[inl2].astype(np.float64),
+                                              uv[inl2].astype(np.float64), K, None, rvec, tvec)
+            inl = inl2
+        R = cv2.Rodrigues(rvec)[0]
+        pose = make_pose(R, tvec.ravel())
+        if pose[2, 3] <= 0:
+            return None, len(inl)
+        return pose, len(inl)

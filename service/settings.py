@@ -1,0 +1,63 @@
+"""Service settings: environment variables with the prefix ``CAS6D_`` (pydantic-settings).
+
+Every field can be set as ``CAS6D_<NAME>`` (case-insensitive), e.g. ``CAS6D_STORE=/data``,
+``CAS6D_ESTIMATOR=sift-pnp``, ``CAS6D_API_KEY=...``.  ``python -m service serve`` turns its
+command-line flags into these variables so that every uvicorn worker process sees the same values.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CAS6D_", extra="ignore")
+
+    # --- server ---------------------------------------------------------------------------
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
+    threads: int = Field(2, ge=1, le=256, description="threads for CPU-bound work per process")
+    queue_size: int = Field(
+        8, ge=0, le=10_000,
+        description="CPU jobs that may wait for a thread; beyond threads + queue_size -> 503")
+    retry_after_s: int = Field(2, ge=1, le=3600, description="Retry-After sent with 503")
+    log_level: str = "info"
+
+    # --- store ----------------------------------------------------------------------------
+    store: Path = Field(Path("cas6d-store"), description="store directory (filesystem backend)")
+    store_backend: str = Field("filesystem", description="only 'filesystem' today")
+
+    # --- estimator ------------------------------------------------------------------------
+    estimator: str = Field("nearest-view", description="registered estimator name")
+    estimator_modules: str = Field(
+        "", description="comma-separated extra modules to import (they register estimators)")
+    estimator_cache_size: int = Field(16, ge=1, le=10_000,
+                                      description="prepared estimators kept in memory (LRU)")
+    default_top_k: int = Field(3, ge=1, le=64)
+
+    # --- limits ---------------------------------------------------------------------------
+    max_body_bytes: int = Field(256 * MiB, ge=1024, description="request body limit (413)")
+    max_image_pixels: int = Field(4096 * 4096, ge=64 * 64, description="per-image pixel limit")
+    min_views: int = Field(4, ge=4, le=10_000)
+    max_views: int = Field(128, ge=4, le=10_000)
+    principal_point_tolerance: float = Field(
+        0.25, gt=0, le=0.5,
+        description="|cx - W/2| <= tol*W and |cy - H/2| <= tol*H (and inside the image)")
+
+    # --- security -------------------------------------------------------------------------
+    api_key: SecretStr | None = Field(None, description="when set, required in X-API-Key")
+
+    def extra_modules(self) -> list[str]:
+        return [m.strip() for m in self.estimator_modules.split(",") if m.strip()]
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

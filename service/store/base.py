@@ -1,0 +1,84 @@
+"""The object-store interface the API talks to (filesystem today, S3-compatible later)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+
+class StoreError(Exception):
+    """Base class of store errors."""
+
+
+class ObjectExists(StoreError):
+    def __init__(self, object_id: str) -> None:
+        super().__init__(f"object {object_id!r} already exists")
+        self.object_id = object_id
+
+
+class ObjectNotFound(StoreError):
+    def __init__(self, object_id: str) -> None:
+        super().__init__(f"object {object_id!r} not found")
+        self.object_id = object_id
+
+
+@dataclass(frozen=True)
+class ObjectRecord:
+    """Index entry of one complete stored object."""
+
+    id: str
+    version: str  # changes on every (re)upload; caches key on (id, version)
+    num_views: int
+    units: str
+    created_at: str  # ISO 8601 UTC; kept when an object is replaced
+    updated_at: str
+    size_bytes: int
+    meta: dict = field(default_factory=dict)  # extent, up, diameter, estimator, image sizes, ...
+
+
+@dataclass
+class StoredObject:
+    """Everything needed to rebuild a support set: the manifest and the encoded images."""
+
+    record: ObjectRecord
+    manifest: dict  # the Manifest as JSON (views[].image are the user's names)
+    images: dict[str, bytes]  # keyed by views[].image
+    support_data: dict  # precomputed at upload (object frame, FPS order, image sizes)
+
+
+class ObjectStore(ABC):
+    """A store of support sets.  All methods are blocking; call them from a worker thread.
+
+    Implementations guarantee that an object is visible (get/list/load) only once it has
+    been written completely, that `put` with the same id is serialised, and that a crash
+    mid-`put` leaves the previous state (no object, or the old version) intact.
+    """
+
+    @abstractmethod
+    def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
+            replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
+        """Store an object; returns (record, created).  Raises ObjectExists unless `replace`."""
+
+    @abstractmethod
+    def get(self, object_id: str) -> ObjectRecord | None: ...
+
+    @abstractmethod
+    def list(self, *, limit: int = 100, offset: int = 0) -> list[ObjectRecord]: ...
+
+    @abstractmethod
+    def count(self) -> int: ...
+
+    @abstractmethod
+    def load(self, object_id: str) -> StoredObject:
+        """Manifest and images of the current version; raises ObjectNotFound."""
+
+    @abstractmethod
+    def delete(self, object_id: str) -> bool:
+        """Remove an object; False when there was none."""
+
+    @abstractmethod
+    def check_writable(self) -> None:
+        """Raise when the store cannot accept writes (used by /readyz)."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release resources."""
