@@ -401,3 +401,15 @@ def test_volume_grid_centre_and_extent():
     np.testing.assert_allclose(grid, [[1 / 128, 1 / 128]], atol=1e-6)  # pixel 64 -> (2·64+1)/128-1
     behind = sampling_grid(np.array([[0, 0, -10.0]]), K, pose, 128)
     assert np.all(behind == -4)
+
+
+def test_fundamental_matrix_epipolar_constraint():
+    K1 = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    K2 = np.array([[700.0, 0, 300], [0, 650, 200], [0, 0, 1]])
+    P1 = g.look_at_pose([0, -5, 1], up=(0, 0, 1))
+    P2 = g.look_at_pose([4, -3, 2], up=(0, 0, 1))
+    x = np.random.default_rng(0).normal(size=(20, 3))
+    u1 = np.c_[g.project_points(K1, P1, x), np.ones(20)]
+    u2 = np.c_[g.project_points(K2, P2, x), np.ones(20)]
+    F = g.fundamental_matrix(K1, P1, K2, P2)
+    assert np.abs(np.einsum("ni,ij,nj->n", u2, F, u1)).max() < 1e-9 * np.abs(F).max() * 1e6

@@ -143,7 +143,7 @@ def main(argv=None) -> None:
             with autocast:
                 loss, stats = OBJECTIVES[m](model, batch)
             loss.backward()
-            total += float(loss)
+            total += loss.item()
             for k, v in stats.items():
                 acc.setdefault(f"{m}_{k}", []).append(v)
         torch.nn.utils.clip_grad_norm_(params, 5.0)

@@ -243,9 +243,9 @@ class NearestViewEstimator(Estimator):
         k = self.distance_range
         lo = f * 2.0 / (k * self.distances.max() * CROP_FILL * CROP_SIZE)
         hi = f * 2.0 / (self.distances.min() / k * CROP_FILL * CROP_SIZE)
-        # The sphere between ~32 px and the image's short side.
+        # The sphere between ~32 px and twice the image's short side (close-ups overflow it).
         lo = max(lo, 32.0 / (CROP_FILL * CROP_SIZE))
-        hi = min(hi, min(shape[:2]) / (CROP_FILL * CROP_SIZE))
+        hi = min(hi, 2.0 * min(shape[:2]) / (CROP_FILL * CROP_SIZE))
         if hi <= lo:
             hi = lo * 1.01
         n = int(np.ceil(np.log2(hi / lo) / self.scale_step)) + 1
@@ -259,10 +259,21 @@ class NearestViewEstimator(Estimator):
         for s in self._scales(K, gray.shape):
             r = (_WORK / CROP_SIZE) / s  # rescale so a crop's 128 px become 64 px
             size = (int(round(gray.shape[1] * r)), int(round(gray.shape[0] * r)))
-            if min(size) < (T + 2) * _CELL:
+            if min(size) < 2 * _CELL:
                 continue
             interp = cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR
-            cells = hog_cells(cv2.resize(gray, size, interpolation=interp))
+            small = cv2.resize(gray, size, interpolation=interp)
+            lr_small = lr_img
+            # An object larger than the (rescaled) image still gets a search window: pad.
+            need = (T + 2) * _CELL
+            px = py = 0
+            if size[0] < need or size[1] < need:
+                px, py = max(0, need - size[0]) // 2 + 1, max(0, need - size[1]) // 2 + 1
+                small = cv2.copyMakeBorder(small, py, py, px, px, cv2.BORDER_CONSTANT, value=0)
+                lr_small = cv2.copyMakeBorder(
+                    cv2.resize(lr_img, size, interpolation=cv2.INTER_AREA), py, py, px, px,
+                    cv2.BORDER_CONSTANT, value=0)
+            cells = hog_cells(small)
             ch, cw = cells.shape[:2]
             if ch < T + 2 or cw < T + 2:
                 continue
@@ -277,7 +288,7 @@ class NearestViewEstimator(Estimator):
             if self.color_weight > 0:
                 # Centre-surround colour evidence, windows centred like the template window
                 # at (y, x) (cells y..y+5): inner 4x4 cells, outer 8x8 cells.
-                col = cv2.resize(lr_img, (cw, ch), interpolation=cv2.INTER_AREA)
+                col = cv2.resize(lr_small, (cw, ch), interpolation=cv2.INTER_AREA)
                 inner = cv2.matchTemplate(col, np.ones((4, 4), np.float32), cv2.TM_CCORR) / 16
                 inner = inner[1:1 + score.shape[0], 1:1 + score.shape[1]]
                 pad = cv2.copyMakeBorder(col, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
@@ -289,7 +300,7 @@ class NearestViewEstimator(Estimator):
             vals = score[peaks]
             for idx in np.argsort(-vals)[: self.n_candidates]:
                 y, x = peaks[0][idx], peaks[1][idx]
-                centre = np.array([(x + T / 2) * _CELL, (y + T / 2) * _CELL]) / r
+                centre = np.array([(x + T / 2) * _CELL - px, (y + T / 2) * _CELL - py]) / r
                 found.append((float(vals[idx]), centre, float(s)))
         found.sort(key=lambda c: -c[0])
         kept = []

@@ -38,6 +38,7 @@ from ..geometry import (
     CROP_SIZE,
     apparent_scale,
     camera_centers,
+    fundamental_matrix,
     make_pose,
     object_crop,
     project_points,
@@ -58,17 +59,6 @@ def _root_sift(desc: np.ndarray | None) -> np.ndarray:
     d = desc.astype(np.float32)
     d /= np.abs(d).sum(1, keepdims=True) + 1e-7
     return np.sqrt(d)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
-def _fundamental(K1, P1, K2, P2) -> np.ndarray:
-    """F with x2ᵀ F x1 = 0 for poses P (object -> camera)."""
-    R = P2[:, :3] @ P1[:, :3].T
-    t = P2[:, 3] - R @ P1[:, 3]
-    return np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
 
 
 def _sampson_matrix(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -257,7 +247,7 @@ class SiftPnPEstimator(Estimator):
         for i, j in self._pairs():
             if len(self.kps[i]) == 0 or len(self.kps[j]) == 0:
                 continue
-            F = _fundamental(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
+            F = fundamental_matrix(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
             epi = _sampson_matrix(F, self.kps[i], self.kps[j]) < self.epipolar_px ** 2
             m = _guided_matches(self.descs[i], self.descs[j], epi, self.ratio, self.max_desc_dist)
             for a, b in m:

@@ -19,6 +19,7 @@ from .normalisation import ObjectFrame, camera_centers, estimate_up
 from .poses import (
     camera_center,
     compose,
+    fundamental_matrix,
     invert,
     make_pose,
     pixel_ray,
@@ -58,6 +59,7 @@ __all__ = [
     "crop_intrinsics",
     "estimate_up",
     "farthest_point_sampling",
+    "fundamental_matrix",
     "focal_along_ray",
     "inplane_angle",
     "initial_pose",

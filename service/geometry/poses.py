@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .rotations import skew
+
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.concatenate(
@@ -72,3 +74,11 @@ def rigid_to_similarity(pose: np.ndarray, scale: float) -> tuple[float, np.ndarr
     """Inverse of `similarity_to_rigid`: returns (s, R, t·s)."""
     pose = np.asarray(pose, float)
     return float(scale), pose[:, :3].copy(), pose[:, 3] * scale
+
+
+def fundamental_matrix(K1: np.ndarray, P1: np.ndarray, K2: np.ndarray,
+                       P2: np.ndarray) -> np.ndarray:
+    """F with x2ᵀ F x1 = 0 between two views given by object -> camera poses."""
+    R = P2[:, :3] @ P1[:, :3].T
+    t = P2[:, 3] - R @ P1[:, 3]
+    return np.linalg.inv(K2).T @ skew(t) @ R @ np.linalg.inv(K1)
