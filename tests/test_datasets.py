@@ -8,18 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import DTU, LMO, needs_dtu, needs_lmo  # noqa: E402
 
 from service import geometry as g
 from service.datasets import bop, dtu
 from service.datasets.ply import read_ply
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-LMO = SHARED / "data" / "lmo"
-DTU = SHARED / "data" / "dtu_scan24"
-needs_lmo = pytest.mark.skipif(not (LMO / "test" / "000002").is_dir(),
-                               reason=f"LM-O data not found at {LMO}")
-needs_dtu = pytest.mark.skipif(not (DTU / "cameras.json").is_file(),
-                               reason=f"DTU scan 24 not found at {DTU}")
 
 # -- PLY ------------------------------------------------------------------------------------
 

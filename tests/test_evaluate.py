@@ -21,13 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import oracle_estimator as oracle  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-LMO = SHARED / "data" / "lmo"
-DTU = SHARED / "data" / "dtu_scan24"
-needs_lmo = pytest.mark.skipif(not (LMO / "test" / "000002").is_dir(),
-                               reason=f"LM-O data not found at {LMO}")
-needs_dtu = pytest.mark.skipif(not (DTU / "cameras.json").is_file(),
-                               reason=f"DTU scan 24 not found at {DTU}")
+from shared_data import DTU, LMO, needs_dtu, needs_lmo  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

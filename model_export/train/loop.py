@@ -137,13 +137,11 @@ def main(argv=None) -> None:
     acc: dict[str, list] = {}
     while step < args.steps and (time.time() - t0) / 60 < args.time_limit:
         opt.zero_grad(set_to_none=True)
-        total = 0.0
         for m in modules:
             batch = next(loaders[m])
             with autocast:
                 loss, stats = OBJECTIVES[m](model, batch)
             loss.backward()
-            total += loss.item()
             for k, v in stats.items():
                 acc.setdefault(f"{m}_{k}", []).append(v)
         torch.nn.utils.clip_grad_norm_(params, 5.0)

@@ -13,6 +13,5 @@ class CascadeConfig:
     detector_supports: int = 16
     refiner_supports: int = 6
     align: str = "exact"  # support crops turned to the query ("exact") or nearest rotation
-    max_query_pixels: int = 4096 * 4096
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128

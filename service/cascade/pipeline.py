@@ -158,7 +158,7 @@ class CascadePipeline:
         poses = [w.pose_to_crop(c.pose) for w, c in zip(q_warps, cands, strict=True)]
         # support crops turned to each candidate's in-plane orientation
         crops = prep.crops
-        views, s_Ks, s_poses, s_imgs = [], [], [], []
+        s_Ks, s_poses, s_imgs = [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
             cdir = camera_center(c.pose)
             near = np.argsort(-(prep.view_dirs @ (cdir / np.linalg.norm(cdir))))[:n_sup]
@@ -171,7 +171,6 @@ class CascadePipeline:
                 vk.append(kk)
                 pk.append(pp)
                 ik.append(img)
-            views.append(near)
             s_Ks.append(vk)
             s_poses.append(pk)
             s_imgs.append(np.stack(ik))
