@@ -3,13 +3,15 @@
     python -m service.evaluate bop ... --estimator cascade-torch \
         --estimator-module model_export.estimator_torch
 
-The checkpoint comes from `CAS6D_CHECKPOINT` (default: runs/cas6d.pt).
+The checkpoint comes from `CAS6D_CHECKPOINT` (default: the shipped float16 weights,
+`model_export/weights/cas6d-cpu.pt`, from which `service/models` was exported).
 """
 
 from __future__ import annotations
 
 import os
 from functools import lru_cache
+from pathlib import Path
 
 from service.estimators.base import register
 from service.estimators.cascade import CascadeEstimator
@@ -17,7 +19,7 @@ from service.estimators.cascade import CascadeEstimator
 from .nets import Cas6D
 from .runners_torch import TorchRunners
 
-DEFAULT_CHECKPOINT = "runs/cas6d.pt"
+DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "weights" / "cas6d-cpu.pt")
 
 
 @lru_cache(maxsize=2)

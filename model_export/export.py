@@ -116,8 +116,16 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="service/models")
     ap.add_argument("--evaluation", help="JSON file of evaluation rows to record")
     ap.add_argument("--model-version", default=None)
+    ap.add_argument("--ship", default=None, metavar="PT",
+                    help="also write a float16 copy of the checkpoint here (the committed torch "
+                         "weights) and export from that copy, so torch and ONNX hold equal weights")
     a = ap.parse_args(argv)
     model, ckpt = Cas6D.load(a.checkpoint)
+    if a.ship:
+        extra = {k: v for k, v in ckpt.items() if k not in ("config", "state")}
+        Path(a.ship).parent.mkdir(parents=True, exist_ok=True)
+        model.save(a.ship, half=True, **extra)
+        model, ckpt = Cas6D.load(a.ship)
     evaluation = json.loads(Path(a.evaluation).read_text()) if a.evaluation else {}
     m = export(model, a.out, provenance=ckpt.get("provenance", {}), evaluation=evaluation,
                model_version=a.model_version or ckpt.get("version", "0"))

@@ -24,6 +24,7 @@ import argparse
 import importlib
 import json
 import math
+import resource
 import sys
 import time
 from collections.abc import Sequence
@@ -34,7 +35,7 @@ import numpy as np
 
 from . import metrics
 from .estimators import Estimator, EstimatorOptions, PoseEstimate, build_estimator
-from .geometry import ObjectFrame, sphere_box
+from .geometry import ObjectFrame, camera_centers, sphere_box
 from .support import SupportSet, read_image
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -57,6 +58,7 @@ class EvalTarget:
     diameter: float
     symmetric: bool = False
     frame: ObjectFrame | None = None  # the support set's object frame (detection boxes)
+    support_centers: np.ndarray | None = None  # (N, 3) support camera centres, user units
 
 
 class Progress:
@@ -116,6 +118,7 @@ def score_estimate(est: PoseEstimate | None, query: EvalQuery, target: EvalTarge
         np.asarray(det, float).reshape(4), sphere_box(query.K, query.pose_gt,
                                                        center=target.frame.center,
                                                        diameter=target.frame.diameter)))
+    e["sel_top1"], e["sel_topk"] = _selection(est, query, target)
     stages = []
     for sp in ([] if est is None else est.stage_poses):
         se = metrics.pose_errors(None if sp is None else np.asarray(sp, float), query.pose_gt,
@@ -124,6 +127,22 @@ def score_estimate(est: PoseEstimate | None, query: EvalQuery, target: EvalTarge
                                           "prj5")})
     e["stages"] = stages
     return e
+
+
+def _selection(est: PoseEstimate | None, query: EvalQuery, target: EvalTarget):
+    """Did the best candidate (top-1), or any of the K (top-K), come from the support view
+    nearest in viewing direction to the true camera?  None when not applicable."""
+    if target.support_centers is None or target.frame is None or est is None:
+        return None, None
+    views = [c.view_index for c in est.candidates]
+    if not views or any(v is None or v < 0 for v in views):
+        return None, None
+    c = target.frame.center
+    d = target.support_centers - c
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    g = camera_centers([query.pose_gt])[0] - c
+    true = int(np.argmax(d @ (g / np.linalg.norm(g))))
+    return views[0] == true, true in views
 
 
 def evaluate_queries(estimator: Estimator, queries: Sequence[EvalQuery], target: EvalTarget, *,
@@ -168,6 +187,11 @@ def _det_iou50(records: Sequence[dict]) -> float | None:
     return float(np.mean([d >= 0.5 for d in det])) if det else None
 
 
+def _frac_known(records: Sequence[dict], key: str) -> float | None:
+    vals = [bool(r[key]) for r in records if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
 def summarise(records: Sequence[dict], **keys) -> dict:
     """One table row from per-query records; `keys` (object, shots, estimator, ...) go first."""
     n = len(records)
@@ -192,6 +216,8 @@ def summarise(records: Sequence[dict], **keys) -> dict:
         "iou50": float(np.mean([r["iou"] >= 0.5 for r in records])) if n else 0.0,
         "iou_median": _median([r["iou"] for r in records]),
         "det_iou50": _det_iou50(records),
+        "sel_top1": _frac_known(records, "sel_top1"),
+        "sel_topk": _frac_known(records, "sel_topk"),
         "ms_per_query": float(np.mean([r["ms"] for r in records])) if n else 0.0,
     })
     n_stages = max((len(r["stages"]) for r in records), default=0)
@@ -238,7 +264,8 @@ def bop_queries(task) -> tuple[list[EvalQuery], EvalTarget]:
                          meta={"image_id": a.image_id, "visib_fract": a.visib_fract})
                for a in task.queries]
     return queries, EvalTarget(task.obj.points, task.obj.diameter, task.obj.symmetric,
-                               task.support.frame)
+                               task.support.frame,
+                               camera_centers([v.pose for v in task.support.views]))
 
 
 def evaluate_bop_object(root, scene: int, obj_id: int, shots: int, estimator_name: str,
@@ -300,7 +327,8 @@ def _pct(x) -> str:
 
 def markdown_table(rows: Sequence[dict]) -> str:
     head = ["object", "shots", "estimator", "n", "ADD(S)-0.1d %", "Prj-5 %", "rot med °",
-            "trans med", "proj med px", "IoU≥0.5 %", "det IoU≥0.5 %", "ms/query", "build s"]
+            "trans med", "proj med px", "IoU≥0.5 %", "det IoU≥0.5 %", "view top-1 %",
+            "view top-K %", "ms/query", "build s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([
@@ -308,6 +336,8 @@ def markdown_table(rows: Sequence[dict]) -> str:
             _pct(r["add01"]), _pct(r["prj5"]), _fmt(r["rot_err_median_deg"]),
             _fmt(r["trans_err_median"], 1), _fmt(r["proj_median"]), _pct(r["iou50"]),
             "-" if r.get("det_iou50") is None else _pct(r["det_iou50"]),
+            "-" if r.get("sel_top1") is None else _pct(r["sel_top1"]),
+            "-" if r.get("sel_topk") is None else _pct(r["sel_topk"]),
             _fmt(r["ms_per_query"], 1), _fmt(r.get("build_ms", 0.0) / 1000.0, 2)]) + " |")
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -317,9 +347,15 @@ def markdown_table(rows: Sequence[dict]) -> str:
             lines.append("| **mean** | " + " | ".join([
                 str(shots), name, str(sum(r["n_queries"] for r in rs)),
                 _pct(np.mean([r["add01"] for r in rs])), _pct(np.mean([r["prj5"] for r in rs])),
-                "", "", "", _pct(np.mean([r["iou50"] for r in rs])), "",
+                "", "", "", _pct(np.mean([r["iou50"] for r in rs])), _mean_pct(rs, "det_iou50"),
+                _mean_pct(rs, "sel_top1"), _mean_pct(rs, "sel_topk"),
                 _fmt(float(np.mean([r["ms_per_query"] for r in rs])), 1), ""]) + " |")
     return "\n".join(lines)
+
+
+def _mean_pct(rows: Sequence[dict], key: str) -> str:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return _pct(float(np.mean(vals))) if vals else ""
 
 
 def stage_table(rows: Sequence[dict]) -> str:
@@ -431,6 +467,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 else:
                     row, records = evaluate_dtu(args.root, shots, name, args.limit, options,
                                                 progress=progress, fail_fast=args.fail_fast)
+                # this process's peak so far: one configuration per process gives its own
+                row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 rows.append(row)
                 if row["n_errors"]:
                     print(f"warning: {row['n_errors']} queries raised in the estimator "

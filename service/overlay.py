@@ -39,12 +39,14 @@ def _line(img, a, b, colour, thickness) -> None:
 
 
 def draw_overlay(image: np.ndarray, K, pose, box_center, box_size, *,
-                 axis_length: float | None = None, detection_box=None) -> np.ndarray:
+                 axis_length: float | None = None, detection_box=None,
+                 box_colour: tuple[int, int, int] = (0, 255, 0), axes: bool = True,
+                 thickness: int | None = None) -> np.ndarray:
     """RGB uint8 copy of `image` with the box (green), the axes at the object origin
     (x red, y green, z blue) and, when given, the 2D detection box (yellow)."""
     out = np.ascontiguousarray(image.copy())
     K = np.asarray(K, float)
-    thickness = max(1, int(round(max(out.shape[:2]) / 400)))
+    thickness = thickness or max(1, int(round(max(out.shape[:2]) / 400)))
     if detection_box is not None and np.all(np.isfinite(detection_box)):
         x0, y0, x1, y1 = np.clip(np.round(np.asarray(detection_box, float)), -_LIMIT, _LIMIT)
         cv2.rectangle(out, (int(x0), int(y0)), (int(x1), int(y1)), (255, 220, 0), thickness)
@@ -55,7 +57,9 @@ def draw_overlay(image: np.ndarray, K, pose, box_center, box_size, *,
     uv, front = _project(K, pose, corners)
     for a, b in _EDGES:
         if front[a] and front[b]:
-            _line(out, uv[a], uv[b], (0, 255, 0), thickness)
+            _line(out, uv[a], uv[b], box_colour, thickness)
+    if not axes:
+        return out
     length = axis_length if axis_length is not None else 0.5 * float(
         np.max(np.abs(np.asarray(box_size, float))))
     axes = np.array([[0, 0, 0], [length, 0, 0], [0, length, 0], [0, 0, length]], float)

@@ -7,10 +7,12 @@ command-line flags into these variables so that every uvicorn worker process see
 
 from __future__ import annotations
 
+import json
+import os
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MiB = 1024 * 1024
@@ -41,6 +43,9 @@ class Settings(BaseSettings):
     estimator_cache_size: int = Field(16, ge=1, le=10_000,
                                       description="prepared estimators kept in memory (LRU)")
     default_top_k: int = Field(3, ge=1, le=64)
+    estimator_options: str = Field(
+        "{}", description="JSON object of estimator options, e.g. for the cascade "
+                          '{"align": "nearest", "detect_max_sides": [320], "stages": 3}')
 
     # --- limits ---------------------------------------------------------------------------
     max_body_bytes: int = Field(256 * MiB, ge=1024, description="request body limit (413)")
@@ -53,6 +58,25 @@ class Settings(BaseSettings):
 
     # --- security -------------------------------------------------------------------------
     api_key: SecretStr | None = Field(None, description="when set, required in X-API-Key")
+
+    @field_validator("estimator_options")
+    @classmethod
+    def _json_object(cls, v: str) -> str:
+        try:
+            doc = json.loads(v)
+        except ValueError as exc:
+            raise ValueError(f"estimator_options is not JSON: {exc}") from exc
+        if not isinstance(doc, dict):
+            raise ValueError("estimator_options must be a JSON object")
+        return v
+
+    def estimator_extra(self) -> dict:
+        """Estimator options: onnxruntime threads per worker (the cores shared between the
+        workers, spinning off when several share them) unless the JSON says otherwise."""
+        cores = os.cpu_count() or 1
+        extra = {"threads": max(1, cores // self.workers), "spinning": self.workers == 1}
+        extra.update(json.loads(self.estimator_options))
+        return extra
 
     def extra_modules(self) -> list[str]:
         return [m.strip() for m in self.estimator_modules.split(",") if m.strip()]

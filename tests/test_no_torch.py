@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.shared_data import LMO, needs_lmo
+
 ROOT = Path(__file__).resolve().parents[1]
 
 _SCRIPT = r"""
@@ -34,3 +36,26 @@ def test_service_imports_without_torch():
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert int(out.stdout.strip()) >= 5
+
+
+_RUN_CASCADE = _SCRIPT.split("import service")[0] + r"""
+from service.datasets import bop
+from service.estimators import EstimatorOptions, build_estimator
+from service.support import read_image
+task = bop.prepare_task(sys.argv[1], 2, 1, 16, limit=1)
+est = build_estimator("cascade", task.support, EstimatorOptions(top_k=2))
+q = task.queries[0]
+res = est.estimate(read_image(q.image_path), q.K)
+assert res.pose is not None and len(res.candidates) == 2
+assert not any(m.split(".")[0] == "torch" for m in sys.modules)
+print(sorted(res.timing_ms))
+"""
+
+
+@needs_lmo
+def test_shipped_cascade_runs_without_torch():
+    """The bundled ONNX model serves a real LM-O query with torch blocked."""
+    out = subprocess.run([sys.executable, "-c", _RUN_CASCADE, str(LMO)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "refiner" in out.stdout

@@ -31,10 +31,16 @@ def load_trunk(pretrained: bool = True) -> nn.Module:
     )
 
 
-class _ConvBNReLU(nn.Sequential):
+def group_norm(channels: int) -> nn.GroupNorm:
+    """Batch-independent normalisation: training batches hold one object each, so BatchNorm's
+    running statistics would not describe a serving batch (K candidates of one query)."""
+    return nn.GroupNorm(min(8, channels // 4), channels)
+
+
+class _ConvNormReLU(nn.Sequential):
     def __init__(self, cin: int, cout: int, k: int = 3):
         super().__init__(nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
-                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+                         group_norm(cout), nn.ReLU(inplace=True))
 
 
 class FeatureExtractor(nn.Module):
@@ -53,13 +59,13 @@ class FeatureExtractor(nn.Module):
         self.lat32 = nn.Conv2d(_TAP_CHANNELS[32], c8, 1)
         self.lat16 = nn.Conv2d(_TAP_CHANNELS[16], c8, 1)
         self.lat8 = nn.Conv2d(_TAP_CHANNELS[8], c8, 1)
-        self.out8 = _ConvBNReLU(c8, c8)
+        self.out8 = _ConvNormReLU(c8, c8)
         self.lat4 = nn.Conv2d(_TAP_CHANNELS[4], c4, 1)
         self.up8 = nn.Conv2d(c8, c4, 1)
-        self.out4 = _ConvBNReLU(c4, c4)
+        self.out4 = _ConvNormReLU(c4, c4)
         self.lat2 = nn.Conv2d(_TAP_CHANNELS[2], c2, 1)
         self.up4 = nn.Conv2d(c4, c2, 1)
-        self.out2 = _ConvBNReLU(c2, c2)
+        self.out2 = _ConvNormReLU(c2, c2)
         self.register_buffer("mean", torch.tensor(cfg.mean).view(1, 3, 1, 1) * 255.0)
         self.register_buffer("std", torch.tensor(cfg.std).view(1, 3, 1, 1) * 255.0)
 

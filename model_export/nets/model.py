@@ -24,9 +24,12 @@ class Cas6D(nn.Module):
         self.selector = Selector(cfg.selector, c8)
         self.refiner = Refiner(cfg.refiner, cfg.feature.channels)
 
-    def save(self, path: str | Path, **extra) -> None:
-        """Trainable state only (the frozen trunk comes from its wheel) plus the config."""
-        trainable = {k: v for k, v in self.state_dict().items()
+    def save(self, path: str | Path, *, half: bool = False, **extra) -> None:
+        """Trainable state only (the frozen trunk comes from its wheel) plus the config.
+        `half` stores float tensors as float16 (the shipped checkpoint: half the bytes);
+        `load` returns float32 either way, so export from the loaded model."""
+        trainable = {k: (v.half() if half and v.is_floating_point() else v)
+                     for k, v in self.state_dict().items()
                      if not k.startswith(("features.stem.", "features.blocks."))}
         torch.save({"config": self.cfg.to_dict(), "state": trainable, **extra}, path)
 
@@ -34,7 +37,8 @@ class Cas6D(nn.Module):
     def load(path: str | Path, map_location="cpu") -> tuple[Cas6D, dict]:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
         model = Cas6D(ModelConfig.from_dict(ckpt["config"]))
-        missing, unexpected = model.load_state_dict(ckpt["state"], strict=False)
+        state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state"].items()}
+        missing, unexpected = model.load_state_dict(state, strict=False)
         bad = [k for k in missing if not k.startswith(("features.stem.", "features.blocks."))]
         if bad or unexpected:
             raise ValueError(f"checkpoint mismatch: missing {bad[:5]}, unexpected {unexpected[:5]}")

@@ -14,12 +14,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .backbone import group_norm
 from .config import RefinerConfig
 
 
 def _conv3d(cin: int, cout: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
-                         nn.BatchNorm3d(cout), nn.ReLU(inplace=True))
+                         group_norm(cout), nn.ReLU(inplace=True))
 
 
 class RefinerStage(nn.Module):
@@ -31,7 +32,7 @@ class RefinerStage(nn.Module):
         # 1x1x1 reduction first: at 64³ a 3x3x3 conv on 3C channels would dominate the cost.
         width = 32 if self.n <= 16 else 16
         layers = [nn.Sequential(nn.Conv3d(3 * channels, width, 1, bias=False),
-                                nn.BatchNorm3d(width), nn.ReLU(inplace=True))]
+                                group_norm(width), nn.ReLU(inplace=True))]
         n = self.n
         while n > 4:
             layers.append(_conv3d(width, min(2 * width, 64), 2))

@@ -43,6 +43,9 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--ckpt-every", type=int, default=100)
     ap.add_argument("--val-every", type=int, default=500)
     ap.add_argument("--val-batches", type=int, default=8)
+    ap.add_argument("--init", default=None,
+                    help="warm start: trainable weights from a model.pt (fresh optimiser); "
+                         "tensors whose name or shape no longer match are skipped")
     ap.add_argument("--time-limit", type=float, default=math.inf, help="stop after N minutes")
     return ap.parse_args(argv)
 
@@ -56,6 +59,16 @@ def save_state(path: Path, model, opt, step: int, args) -> None:
     torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
                 "config": model.cfg.to_dict(), "args": vars(args)}, tmp)
     tmp.replace(path)
+
+
+def warm_start(model: Cas6D, path: str) -> str:
+    """Copy every tensor of a checkpoint whose name and shape still match (e.g. BatchNorm
+    affine weights into GroupNorm); the rest keep their initialisation."""
+    state = torch.load(path, map_location="cpu", weights_only=False)["state"]
+    own = model.state_dict()
+    ok = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(ok, strict=False)
+    return f"{len(ok)} tensors copied, {len(state) - len(ok)} skipped"
 
 
 def validate(model: Cas6D, modules, args, batches: int) -> dict:
@@ -117,6 +130,8 @@ def main(argv=None) -> None:
         opt.load_state_dict(ckpt["opt"])
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}", flush=True)
+    elif args.init:
+        print(f"initialised from {args.init}: {warm_start(model, args.init)}", flush=True)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(
             s / max(args.steps, 1), 1.0))), last_epoch=step - 1)

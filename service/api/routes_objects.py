@@ -127,6 +127,7 @@ def _store_object(svc: Service, manifest: Manifest, images: dict[str, bytes], re
     record, created = svc.store.put(doc, {v.image: images[v.image] for v in manifest.views},
                                     svc.support_data(support, sizes), replace=replace, meta=meta)
     svc.cache.put((record.id, record.version), prepared)
+    svc.save_prepared(record.id, record.version, prepared)
     return record, created
 
 
@@ -205,6 +206,7 @@ def delete_object(request: Request, object_id: str = ObjectId) -> Response:
     if not svc.store.delete(object_id):
         raise not_found(object_id)
     svc.cache.evict(object_id)
+    svc.drop_prepared(object_id)
     return Response(status_code=204)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import logging
@@ -131,7 +132,48 @@ class Service:
             raise ApiProblem(422, f"{len(errors)} support image(s) failed the checks", errors)
         return support_set_from_manifest(manifest, decoded), sizes
 
-    def prepare(self, support: SupportSet, trigger: str) -> Prepared:
+    # ------------------------------------------------------------ prepared support on disk
+    def prepared_path(self, object_id: str, version: int) -> Path:
+        """Per-object preprocessing of the learned cascade (crops, rotations, all support
+        features), keyed by object version and the feature network's sha256."""
+        tag = "none"
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            tag = json.loads(model_manifest_path().read_text())["files"]["features"]["sha256"][:16]
+        return Path(self.settings.store) / "prepared" / f"{object_id}@{version}-{tag}.npz"
+
+    def save_prepared(self, object_id: str, version: int, prepared: Prepared) -> None:
+        data = getattr(prepared.estimator, "prepared", None)
+        if data is None or not hasattr(data, "save"):
+            return
+        path = self.prepared_path(object_id, version)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            data.save(tmp)
+            os.replace(tmp, path)  # readers see the old file or the whole new one
+        except OSError as exc:
+            log.warning("could not keep prepared support of %s on disk: %s", object_id, exc)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+    def load_prepared(self, object_id: str, version: int):
+        from ..cascade.prepare import PreparedSupport
+
+        path = self.prepared_path(object_id, version)
+        if not path.is_file() or not self.estimator_name.startswith("cascade"):
+            return None
+        try:
+            return PreparedSupport.load(path)
+        except (OSError, ValueError, KeyError) as exc:  # stale format or damaged: rebuild
+            log.warning("ignoring prepared support %s: %s", path, exc)
+            return None
+
+    def drop_prepared(self, object_id: str) -> None:
+        for p in (Path(self.settings.store) / "prepared").glob(f"{object_id}@*.npz"):
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+    def prepare(self, support: SupportSet, trigger: str, prepared_data=None) -> Prepared:
         """Build the configured estimator; failures -> 422 (the support set is unusable)."""
         if self.estimator_error:
             raise ApiProblem(503, self.estimator_error, [("estimator", self.estimator_error)],
@@ -139,8 +181,13 @@ class Service:
                              headers={"Retry-After": str(self.settings.retry_after_s)})
         t0 = time.perf_counter()
         try:
+            extra = self.settings.estimator_extra()
+            stages = extra.pop("stages", None)
+            if prepared_data is not None:
+                extra["prepared"] = prepared_data
             est = build_estimator(self.estimator_name, support,
-                                  EstimatorOptions(top_k=self.settings.default_top_k))
+                                  EstimatorOptions(top_k=self.settings.default_top_k,
+                                                   stages=stages, extra=extra))
         except (KeyError, ImportError) as exc:
             raise ApiProblem(503, f"estimator unavailable: {exc}", [("estimator", str(exc))],
                              slug="not-ready", title="Service not ready") from exc
@@ -171,7 +218,11 @@ class Service:
             stored = self.store.load(record.id)
             manifest = Manifest.model_validate(stored.manifest)
             support, _ = self.decode_support(manifest, stored.images)
-            return self.prepare(support, "lazy")
+            data = self.load_prepared(record.id, record.version)
+            prepared = self.prepare(support, "disk" if data is not None else "lazy", data)
+            if data is None:
+                self.save_prepared(record.id, record.version, prepared)
+            return prepared
 
         return self.cache.get_or_build((record.id, record.version), build)
 

@@ -156,25 +156,33 @@ class CascadePipeline:
         q_imgs = np.stack([w.warp(image) for w in q_warps])
         q_maps = self.runners.features(to_chw(q_imgs))
         poses = [w.pose_to_crop(c.pose) for w, c in zip(q_warps, cands, strict=True)]
-        # support crops turned to each candidate's in-plane orientation
+        # support crops turned to each candidate's in-plane orientation: exactly (features of
+        # freshly cut crops) or to the nearest prepared rotation (features cached per object)
         crops = prep.crops
-        s_Ks, s_poses, s_imgs = [], [], []
+        exact = self.cfg.align == "exact"
+        s_Ks, s_poses, s_imgs, s_idx = [], [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
             cdir = camera_center(c.pose)
             near = np.argsort(-(prep.view_dirs @ (cdir / np.linalg.norm(cdir))))[:n_sup]
-            vk, pk, ik = [], [], []
+            vk, pk = [], []
             for j in near:
                 angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
-                if self.cfg.align != "exact":
-                    angle = float(prep.rotations[np.argmin(np.abs(prep.rotations - angle))])
-                img, kk, pp = crops.turned(j, angle, size)
+                if exact:
+                    img, kk, pp = crops.turned(j, angle, size)
+                    s_imgs.append(img)
+                else:
+                    r = int(np.argmin(np.abs(np.angle(np.exp(1j * (prep.rotations - angle))))))
+                    kk, pp = crops.turned_camera(j, float(prep.rotations[r]), size)
+                    s_idx.append((j, r))
                 vk.append(kk)
                 pk.append(pp)
-                ik.append(img)
             s_Ks.append(vk)
             s_poses.append(pk)
-            s_imgs.append(np.stack(ik))
-        s_maps = self.runners.features(to_chw(np.concatenate(s_imgs)))
+        if exact:
+            s_maps = self.runners.features(to_chw(np.stack(s_imgs)))
+        else:
+            jj, rr = np.array(s_idx).T
+            s_maps = [prep.rot_maps(level)[jj, rr].astype(np.float32) for level in range(3)]
         k = len(cands)
         for s in range(stages):
             n = self.runners.refiner_sizes[s]
@@ -208,9 +216,9 @@ class CascadePipeline:
             t1 = time.perf_counter()
             cands = self.select(prep, image, K, det, top_k)
             timing["selector"] = _ms(t1)
-        else:
-            cands = [Candidate(-1, 0.0, float("nan"), np.asarray(prior_pose, float),
-                               [np.asarray(prior_pose, float)])]
+        else:  # tracking / external initialiser: one (3,4) prior or K of them (K,3,4)
+            priors = np.asarray(prior_pose, float).reshape(-1, 3, 4)
+            cands = [Candidate(-1, 0.0, float("nan"), p, [p]) for p in priors]
         t2 = time.perf_counter()
         if stages > 0:
             self.refine(prep, image, K, cands, stages)

@@ -2,8 +2,12 @@
 
 Each support view is stored as a *wide* upright look-at crop (√2 × the crop
 size, same focal) so crops turned to any in-plane angle can be cut from it
-later without the full photo; the selector's rotated crops and the detector
-kernels are computed here once.
+later without the full photo.  The features of every view turned by every
+selector rotation are computed here once, at all three pyramid levels: the
+detector kernels and the selector read the stride-8 maps, and the refiner
+(with `align="nearest"`) reads the stride-4/2 maps instead of re-running the
+feature network on freshly turned crops per query.  The finer maps are kept in
+float16 (they are 90 % of the bytes; the cast changes features by < 1e-3).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from ..support import SupportSet
 from .config import CascadeConfig
 from .runners import StageRunners
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass
@@ -36,6 +40,12 @@ class PreparedSupport:
     view_dirs: np.ndarray  # (N, 3) unit camera directions, normalised object frame
     rot_f8: np.ndarray  # (N, R, C, 16, 16) selector features of the rotated crops
     rotations: np.ndarray  # (R,) radians
+    rot_f4: np.ndarray  # (N, R, C4, 32, 32) float16, stride-4 maps of the rotated crops
+    rot_f2: np.ndarray  # (N, R, C2, 64, 64) float16, stride-2 maps
+
+    def rot_maps(self, level: int) -> np.ndarray:
+        """Pyramid level 0/1/2 (stride 8/4/2) of every (view, rotation)."""
+        return (self.rot_f8, self.rot_f4, self.rot_f2)[level]
 
     @property
     def crops(self) -> SupportCrops:
@@ -80,6 +90,11 @@ class SupportCrops:
         w = sub_crop(self.wide_K[i], angle, size)
         return w.warp(self.wide_crops[i]), w.K, w.pose_to_crop(self.crop_pose[i])
 
+    def turned_camera(self, i: int, angle: float, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(K, pose) of view i's crop turned by `angle`, without warping the image."""
+        w = sub_crop(self.wide_K[i], angle, size)
+        return w.K, w.pose_to_crop(self.crop_pose[i])
+
 
 def support_crops(images, Ks, poses_n, up: np.ndarray, size: int) -> SupportCrops:
     """Wide upright crops of views given by normalised poses (the service and training path)."""
@@ -113,12 +128,13 @@ def prepare_support(support: SupportSet, runners: StageRunners,
                           support.normalised_poses(), frame.up, size)
     rot_images = rotated_crops(crops, rotations, size)
     n, r = rot_images.shape[:2]
-    f8 = batched_f8(runners, rot_images.reshape(n * r, size, size, 3))
+    f8, f4, f2 = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
     return PreparedSupport(
         center=frame.center, diameter=frame.diameter, up=frame.up,
         order=farthest_point_sampling(crops.view_dirs, n), wide_crops=crops.wide_crops,
         wide_K=crops.wide_K, crop_K=crops.crop_K, crop_pose=crops.crop_pose,
         view_dirs=crops.view_dirs, rot_f8=f8.reshape(n, r, *f8.shape[1:]), rotations=rotations,
+        rot_f4=f4.reshape(n, r, *f4.shape[1:]), rot_f2=f2.reshape(n, r, *f2.shape[1:]),
     )
 
 
@@ -127,6 +143,9 @@ def to_chw(images: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(images, np.float32).transpose(0, 3, 1, 2))
 
 
-def batched_f8(runners: StageRunners, images: np.ndarray, batch: int = 32) -> np.ndarray:
-    out = [runners.features(to_chw(images[i:i + batch]))[0] for i in range(0, len(images), batch)]
-    return np.concatenate(out).astype(np.float32)
+def batched_features(runners: StageRunners, images: np.ndarray, batch: int = 32):
+    """(f8 float32, f4 float16, f2 float16) of many crops, `batch` at a time."""
+    outs = [runners.features(to_chw(images[i:i + batch])) for i in range(0, len(images), batch)]
+    return (np.concatenate([o[0] for o in outs]).astype(np.float32),
+            np.concatenate([o[1] for o in outs]).astype(np.float16),
+            np.concatenate([o[2] for o in outs]).astype(np.float16))

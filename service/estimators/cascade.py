@@ -50,6 +50,17 @@ class CascadeEstimator(Estimator):
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
+        # init="template": the classical detector + retrieval of `nearest-view` proposes the
+        # K initial poses and the learned refiner takes over (init="learned" is the default)
+        self.init = extra.get("init", "learned")
+        if self.init not in ("learned", "template"):
+            raise ValueError(f"option init must be 'learned' or 'template', got {self.init!r}")
+        self.initialiser = None
+        if self.init == "template":
+            from .nearest_view import NearestViewEstimator
+
+            self.initialiser = NearestViewEstimator(support, EstimatorOptions(
+                top_k=self.options.top_k, extra=dict(extra.get("template_options", {}))))
 
     def make_runners(self) -> StageRunners:
         raise NotImplementedError
@@ -61,6 +72,15 @@ class CascadeEstimator(Estimator):
         frame = self.prepared.frame
         prior = self.options.extra.get("prior_pose")
         prior_n = None if prior is None else frame.normalise_pose(np.asarray(prior, float))
+        init_box, init_ms = None, {}
+        if prior_n is None and self.initialiser is not None:
+            first = self.initialiser.estimate(image, K)
+            init_ms = {f"template_{k}": v for k, v in first.timing_ms.items() if k != "total"}
+            if first.pose is None:
+                return PoseEstimate(None, 0.0, timing_ms=init_ms)
+            init_box = first.box
+            prior_n = np.stack([frame.normalise_pose(np.asarray(c.pose, float))
+                                for c in first.candidates])
         out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
                                 top_k=self.options.top_k, stages=self.options.stages,
                                 prior_pose=prior_n)
@@ -69,14 +89,17 @@ class CascadeEstimator(Estimator):
         det = out["detection"]
         score = best.confidence if np.isfinite(best.confidence) else (
             det.score if det is not None else 0.0)
+        timing = {**init_ms, **out["timing_ms"]}
+        if init_ms:
+            timing["total"] = timing["total"] + sum(init_ms.values())
         return PoseEstimate(
             pose=frame.denormalise_pose(best.pose),
             score=float(score),
-            box=None if det is None else det.box(self.pipeline.cfg.crop_size),
+            box=init_box if det is None else det.box(self.pipeline.cfg.crop_size),
             candidates=[Candidate(frame.denormalise_pose(c.pose),
                                   float(c.confidence if np.isfinite(c.confidence)
                                         else c.select_logit), c.view) for c in cands],
-            timing_ms=out["timing_ms"],
+            timing_ms=timing,
             stage_poses=[frame.denormalise_pose(p) for p in best.stage_poses],
         )
 

@@ -26,11 +26,12 @@ LMO = SHARED / "data" / "lmo"
 def exported(tmp_path_factory):
     torch.manual_seed(0)
     model = Cas6D().eval()
-    # Non-trivial BatchNorm statistics so a wrong layout in export would show.
+    # Non-trivial GroupNorm affine parameters so a wrong layout in export would show.
     for mod in model.modules():
-        if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm) and mod.weight.requires_grad:
-            mod.running_mean.uniform_(-0.2, 0.2)
-            mod.running_var.uniform_(0.5, 1.5)
+        if isinstance(mod, torch.nn.GroupNorm):
+            with torch.no_grad():
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.uniform_(-0.2, 0.2)
     out = tmp_path_factory.mktemp("models")
     export(model, out, provenance={"data": "random init (test)"})
     return model, out

@@ -1,0 +1,257 @@
+"""Latency, memory and throughput of the cascade on LM-O queries (a benchmark, not a test).
+
+    python -m service.bench --json docs/bench.json
+
+Every onnxruntime profile runs in a child process that never imports torch, so
+its peak RSS is what a serving worker needs; PyTorch eager runs the same
+pipeline (same support preparation, same NumPy orchestration) in this process,
+giving the ONNX-over-torch latency ratio.  The refiner's achieved GFLOP/s
+(convolutions and matmuls counted by torch's FLOP counter over the refiner
+phase: candidate and support crop features plus every stage) is set against a
+large float32 matrix multiply timed here in the same run.
+
+The "paper" profile uses the paper architecture (volumes 16³/32³/64³, 16/8/4
+bins).  No paper-profile weights are trained on this machine, so unless
+`--paper-model-dir` names an export, a freshly initialised paper model is
+exported to a temporary directory: its numbers are timing only (latency does
+not depend on weight values), never accuracy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .estimators import EstimatorOptions, build_estimator
+from .estimators.cascade import model_dir as default_model_dir
+from .support import read_image
+
+_SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+
+# name -> (model: "shipped" | "paper", K, cascade options)
+PROFILES: dict[str, tuple[str, int, dict]] = {
+    "paper": ("paper", 3, {}),
+    "paper-k1": ("paper", 1, {}),
+    "shipped": ("shipped", 3, {}),
+    "shipped-k1": ("shipped", 1, {}),
+    "fast": ("shipped", 1, {"detect_max_sides": [256]}),
+}
+STAGES = ("detector", "selector", "refiner", "total")
+
+
+def _queries(root: Path, obj: int, shots: int, n: int):
+    from .datasets import bop
+
+    task = bop.prepare_task(root, 2, obj, shots, limit=n)
+    return task.support, [(read_image(a.image_path), a.K) for a in task.queries]
+
+
+def _percentiles(values: list[float]) -> dict:
+    a = np.asarray(values, float)
+    return {"p50_ms": round(float(np.percentile(a, 50)), 1),
+            "p95_ms": round(float(np.percentile(a, 95)), 1)}
+
+
+def time_estimator(name: str, support, queries, k: int, extra: dict, warmup: int):
+    """Per-stage p50/p95 over the queries (after `warmup` untimed ones) and prep time;
+    returns (row, estimator)."""
+    t0 = time.perf_counter()
+    est = build_estimator(name, support, EstimatorOptions(top_k=k, extra=dict(extra)))
+    prep_ms = (time.perf_counter() - t0) * 1000
+    for img, K in queries[:warmup]:
+        est.estimate(img, K)
+    per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    for img, K in queries[warmup:]:
+        t = est.estimate(img, K).timing_ms
+        for s in STAGES:
+            per_stage[s].append(t.get(s, 0.0))
+    out = {s: _percentiles(v) for s, v in per_stage.items()}
+    row = {"k": k, **out["total"], "stages": out, "prepare_support_ms": round(prep_ms, 1),
+           "queries": len(queries) - warmup}
+    return row, est
+
+
+def gemm_gflops(n: int = 2048, repeats: int = 5) -> float:
+    a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
+    b = a.T.copy()
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n**3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+# ---------------------------------------------------------------- onnxruntime child
+def child(args) -> None:
+    """Time the ONNX profiles of one model directory; prints one JSON line."""
+    os.environ["CAS6D_MODEL_DIR"] = args.model_dir
+    support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
+    out = {}
+    extra0 = {"threads": args.threads}
+    prepared = None
+    for name in args.profiles.split(","):
+        _, k, opts = PROFILES[name]
+        extra = {**extra0, **opts, **({"prepared": prepared} if prepared else {})}
+        out[name], est = time_estimator("cascade", support, queries, k, extra, args.warmup)
+        prepared = est.prepared
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["torch_imported"] = "torch" in sys.modules
+    print("BENCH " + json.dumps(out), flush=True)
+
+
+def run_child(model: str, profiles: list[str], args) -> dict:
+    cmd = [sys.executable, "-m", "service.bench", "--child", "--model-dir", model,
+           "--profiles", ",".join(profiles), "--queries", str(args.queries),
+           "--warmup", str(args.warmup), "--object", str(args.object), "--shots",
+           str(args.shots), "--root", str(args.root), "--threads", str(args.threads)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    lines = [ln for ln in res.stdout.splitlines() if ln.startswith("BENCH ")]
+    if res.returncode or not lines:
+        raise RuntimeError(f"benchmark child failed ({res.returncode}):\n{res.stderr[-3000:]}")
+    return json.loads(lines[-1][6:])
+
+
+# ---------------------------------------------------------------- torch side
+def refiner_flops(checkpoint: str, k: int) -> float:
+    """FLOPs of the refiner phase for K candidates: crop features + every stage."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from model_export.nets import Cas6D
+
+    model, _ = Cas6D.load(checkpoint)
+    model.eval()
+    cfg = model.cfg.refiner
+    v = cfg.num_supports
+    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+        maps = model.features(torch.rand(k * (1 + v), 3, 128, 128) * 255)
+        for s, stage in enumerate(model.refiner.stages):
+            m = maps[s]
+            q, sup = m[:k], m[k:].reshape(k, v, *m.shape[1:])
+            n = stage.n
+            stage(q, sup, torch.rand(k, n**3, 2) * 2 - 1, torch.rand(k, v, n**3, 2) * 2 - 1)
+    return float(fc.get_total_flops())
+
+
+def paper_export(out: Path) -> Path:
+    """A freshly initialised paper-profile model exported for timing (not for accuracy)."""
+    import torch
+
+    from model_export.export import export
+    from model_export.nets import Cas6D
+    from model_export.nets.config import PAPER
+
+    torch.manual_seed(0)
+    export(Cas6D(PAPER), out, provenance={"data": "none: untrained, timing only"})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", type=Path, default=_SHARED)
+    ap.add_argument("--object", type=int, default=1)
+    ap.add_argument("--shots", type=int, default=16)
+    ap.add_argument("--queries", type=int, default=20, help="timed queries per profile")
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--model-dir", default=str(default_model_dir()))
+    ap.add_argument("--paper-model-dir", default=None)
+    ap.add_argument("--checkpoint", default=None,
+                    help="torch checkpoint of the shipped model (default: model_export/weights)")
+    ap.add_argument("--profiles", default=",".join(PROFILES))
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(args)
+        return 0
+
+    names = args.profiles.split(",")
+    result: dict = {"machine": {"cpus": os.cpu_count(), "threads": args.threads},
+                    "queries": args.queries, "object": args.object, "shots": args.shots}
+    result["gemm_gflops_per_s"] = round(gemm_gflops(), 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        by_model = {"shipped": args.model_dir, "paper": args.paper_model_dir}
+        if any(PROFILES[n][0] == "paper" for n in names) and not by_model["paper"]:
+            by_model["paper"] = str(paper_export(Path(tmp) / "paper"))
+        profiles, rss = {}, {}
+        for model, path in by_model.items():
+            mine = [n for n in names if PROFILES[n][0] == model]
+            if mine:
+                r = run_child(path, mine, args)
+                rss[model] = round(r["peak_rss_mb"], 1)
+                profiles.update({n: r[n] for n in mine})
+    result["profiles"] = profiles
+    result["peak_rss_mb"] = max(rss.values())
+    result["peak_rss_mb_by_model"] = rss
+    result["paper_weights"] = "untrained (timing only)" if not args.paper_model_dir else \
+        args.paper_model_dir
+
+    torch_row = _torch_side(args, result)
+    if torch_row is not None:
+        result["torch"] = torch_row
+    _print_table(result)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def _torch_side(args, result: dict) -> dict | None:
+    """PyTorch eager on the shipped model at K = 3, and the refiner's achieved GFLOP/s."""
+    try:
+        import torch
+
+        import model_export.estimator_torch as et
+    except ImportError:
+        return None
+    torch.set_num_threads(args.threads)
+    ckpt = args.checkpoint or os.environ.get("CAS6D_CHECKPOINT", et.DEFAULT_CHECKPOINT)
+    if not Path(ckpt).is_file():
+        print(f"no torch checkpoint at {ckpt}: skipping the eager comparison", file=sys.stderr)
+        return None
+    support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
+    row, _ = time_estimator("cascade-torch", support, queries, 3, {"checkpoint": ckpt},
+                         args.warmup)
+    onnx = result["profiles"].get("shipped")
+    if onnx:
+        result["onnx_over_torch"] = round(onnx["p50_ms"] / row["p50_ms"], 3)
+        flops = refiner_flops(ckpt, 3)
+        sec = onnx["stages"]["refiner"]["p50_ms"] / 1000
+        result["refiner_gflop"] = round(flops / 1e9, 2)
+        result["refiner_gflops_per_s"] = round(flops / sec / 1e9, 1)
+        result["refiner_over_gemm"] = round(result["refiner_gflops_per_s"] /
+                                            result["gemm_gflops_per_s"], 3)
+    return row
+
+
+def _print_table(r: dict) -> None:
+    print(f"{'profile':<12} {'K':>2} " + " ".join(f"{s + ' p50/p95':>20}" for s in STAGES))
+    rows = dict(r["profiles"])
+    if "torch" in r:
+        rows["shipped/torch"] = r["torch"]
+    for name, row in rows.items():
+        cells = [f"{row['stages'][s]['p50_ms']:>9.0f}/{row['stages'][s]['p95_ms']:<8.0f} ms"
+                 for s in STAGES]
+        print(f"{name:<12} {row['k']:>2} " + " ".join(f"{c:>20}" for c in cells))
+    for key in ("onnx_over_torch", "peak_rss_mb", "refiner_gflop", "refiner_gflops_per_s",
+                "gemm_gflops_per_s", "refiner_over_gemm"):
+        if key in r:
+            print(f"{key:<22} {r[key]}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
