@@ -110,23 +110,46 @@ def export(model: Cas6D, out_dir: str | Path, *, provenance: dict | None = None,
     return manifest
 
 
+def summarise_evaluation(rows) -> dict:
+    """Evaluation-CLI rows -> the manifest's compact record (per object and shots)."""
+    if isinstance(rows, dict):
+        return rows
+    keep = ("dataset", "object", "shots", "estimator", "n_queries", "add01", "prj5",
+            "det_iou50", "rot_err_median_deg", "proj_median", "ms_per_query")
+    return {"command": "python -m service.report (docs/results.md)",
+            "rows": [{k: r.get(k) for k in keep} for r in rows]}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--checkpoint", help="trained model.pt; without it, only the manifest's "
+                                         "evaluation record is replaced (--evaluation)")
     ap.add_argument("--out", default="service/models")
     ap.add_argument("--evaluation", help="JSON file of evaluation rows to record")
     ap.add_argument("--model-version", default=None)
+    ap.add_argument("--provenance", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra provenance recorded in the manifest (e.g. warm_start=...)")
     ap.add_argument("--ship", default=None, metavar="PT",
                     help="also write a float16 copy of the checkpoint here (the committed torch "
                          "weights) and export from that copy, so torch and ONNX hold equal weights")
     a = ap.parse_args(argv)
+    if not a.checkpoint:
+        if not a.evaluation:
+            ap.error("give --checkpoint (export) or --evaluation (update the manifest)")
+        path = Path(a.out) / "manifest.json"
+        manifest = json.loads(path.read_text())
+        manifest["evaluation"] = summarise_evaluation(json.loads(Path(a.evaluation).read_text()))
+        path.write_text(json.dumps(manifest, indent=1))
+        return
     model, ckpt = Cas6D.load(a.checkpoint)
+    ckpt.setdefault("provenance", {}).update(kv.split("=", 1) for kv in a.provenance)
     if a.ship:
         extra = {k: v for k, v in ckpt.items() if k not in ("config", "state")}
         Path(a.ship).parent.mkdir(parents=True, exist_ok=True)
         model.save(a.ship, half=True, **extra)
         model, ckpt = Cas6D.load(a.ship)
-    evaluation = json.loads(Path(a.evaluation).read_text()) if a.evaluation else {}
+    evaluation = summarise_evaluation(json.loads(Path(a.evaluation).read_text())) \
+        if a.evaluation else {}
     m = export(model, a.out, provenance=ckpt.get("provenance", {}), evaluation=evaluation,
                model_version=a.model_version or ckpt.get("version", "0"))
     print(json.dumps({k: v["sha256"][:12] for k, v in m["files"].items()}, indent=1))

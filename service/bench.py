@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,7 @@ import numpy as np
 
 from .estimators import EstimatorOptions, build_estimator
 from .estimators.cascade import model_dir as default_model_dir
+from .evaluate import peak_rss_mb
 from .support import read_image
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
@@ -44,6 +44,7 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "shipped": ("shipped", 3, {}),
     "shipped-k1": ("shipped", 1, {}),
     "fast": ("shipped", 1, {"detect_max_sides": [256]}),
+    "paper-arena": ("paper", 3, {"arena": True}),
 }
 STAGES = ("detector", "selector", "refiner", "total")
 
@@ -107,7 +108,7 @@ def child(args) -> None:
         extra = {**extra0, **opts, **({"prepared": prepared} if prepared else {})}
         out[name], est = time_estimator("cascade", support, queries, k, extra, args.warmup)
         prepared = est.prepared
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mb"] = peak_rss_mb()
     out["torch_imported"] = "torch" in sys.modules
     print("BENCH " + json.dumps(out), flush=True)
 
@@ -125,8 +126,10 @@ def run_child(model: str, profiles: list[str], args) -> dict:
 
 
 # ---------------------------------------------------------------- torch side
-def refiner_flops(checkpoint: str, k: int) -> float:
-    """FLOPs of the refiner phase for K candidates: crop features + every stage."""
+def refiner_flops(checkpoint: str, k: int, support_features: bool = False) -> float:
+    """FLOPs of the refiner phase for K candidates: the candidates' crop features (and the
+    supports' too unless they come from the per-object cache, `align="nearest"`) plus every
+    stage."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -137,10 +140,11 @@ def refiner_flops(checkpoint: str, k: int) -> float:
     cfg = model.cfg.refiner
     v = cfg.num_supports
     with torch.inference_mode(), FlopCounterMode(display=False) as fc:
-        maps = model.features(torch.rand(k * (1 + v), 3, 128, 128) * 255)
+        maps = model.features(torch.rand(k * (1 + v if support_features else 1), 3, 128,
+                                         128) * 255)
         for s, stage in enumerate(model.refiner.stages):
-            m = maps[s]
-            q, sup = m[:k], m[k:].reshape(k, v, *m.shape[1:])
+            q = maps[s][:k]
+            sup = torch.rand(k, v, *q.shape[1:])
             n = stage.n
             stage(q, sup, torch.rand(k, n**3, 2) * 2 - 1, torch.rand(k, v, n**3, 2) * 2 - 1)
     return float(fc.get_total_flops())
@@ -195,7 +199,8 @@ def main(argv=None) -> int:
                 rss[model] = round(r["peak_rss_mb"], 1)
                 profiles.update({n: r[n] for n in mine})
     result["profiles"] = profiles
-    result["peak_rss_mb"] = max(rss.values())
+    # the serving process runs the shipped model; the paper profile's peak is reported apart
+    result["peak_rss_mb"] = rss.get("shipped", max(rss.values()))
     result["peak_rss_mb_by_model"] = rss
     result["paper_weights"] = "untrained (timing only)" if not args.paper_model_dir else \
         args.paper_model_dir
@@ -229,7 +234,9 @@ def _torch_side(args, result: dict) -> dict | None:
     onnx = result["profiles"].get("shipped")
     if onnx:
         result["onnx_over_torch"] = round(onnx["p50_ms"] / row["p50_ms"], 3)
-        flops = refiner_flops(ckpt, 3)
+        from .cascade import CascadeConfig
+
+        flops = refiner_flops(ckpt, 3, support_features=CascadeConfig().align == "exact")
         sec = onnx["stages"]["refiner"]["p50_ms"] / 1000
         result["refiner_gflop"] = round(flops / 1e9, 2)
         result["refiner_gflops_per_s"] = round(flops / sec / 1e9, 1)

@@ -24,7 +24,6 @@ import argparse
 import importlib
 import json
 import math
-import resource
 import sys
 import time
 from collections.abc import Sequence
@@ -93,6 +92,20 @@ class Progress:
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (self.width - filled)}] "
                           f"{self.done}/{self.total} {rate:.1f} q/s")
         self.stream.flush()
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident set in MiB (VmHWM; getrusage's ru_maxrss would carry
+    the parent's peak across execve)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _finite_or_inf(x: float) -> float:
@@ -468,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     row, records = evaluate_dtu(args.root, shots, name, args.limit, options,
                                                 progress=progress, fail_fast=args.fail_fast)
                 # this process's peak so far: one configuration per process gives its own
-                row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+                row["peak_rss_mb"] = peak_rss_mb()
                 rows.append(row)
                 if row["n_errors"]:
                     print(f"warning: {row['n_errors']} queries raised in the estimator "

@@ -51,18 +51,42 @@ def run_eval(name: str, argv: list[str], out: Path, reuse: bool, env: dict | Non
     return rows, recs
 
 
+def parse_spec(spec: str) -> tuple[str, list[str]]:
+    """'cascade:init=template' -> ('cascade', ['--option', 'init=template']); the whole spec
+    is the row label."""
+    name, _, opts = spec.partition(":")
+    argv: list[str] = []
+    for kv in filter(None, opts.split(";")):
+        argv += ["--option", kv]
+    return name, argv
+
+
+def _slug(spec: str) -> str:
+    return spec.replace(":", "_").replace("=", "-").replace(";", "_")
+
+
 def run_all(args) -> dict:
     out = args.runs
     reuse = args.reuse
     lmo = ["bop", "--root", str(args.lmo), "--scene", "2", "--objects", "1,5,12"]
-    res: dict = {"main": {}, "ablation": {}}
-    for est in args.estimators:
-        res["main"][est] = run_eval(f"lmo_{est}", [*lmo, "--estimator", est, "--shots", "16,32",
-                                                   "--limit", str(args.limit)], out, reuse)
-    res["dtu"] = run_eval("dtu", ["dtu", "--root", str(args.dtu), "--shots", "16",
-                                  "--estimator", ",".join(args.estimators)], out, reuse)
-    if "cascade" in args.estimators:
-        abl = [*lmo, "--estimator", "cascade", "--shots", "32", "--limit", str(args.ablation_limit)]
+    res: dict = {"main": {}, "ablation": {}, "dtu": ([], [])}
+    for spec in args.estimators:
+        name, opts = parse_spec(spec)
+        res["main"][spec] = run_eval(f"lmo_{_slug(spec)}", [
+            *lmo, "--estimator", name, *opts, "--shots", "16,32", "--limit", str(args.limit)],
+            out, reuse)
+        for r in res["main"][spec][0]:
+            r["estimator"] = spec
+        rows, recs = run_eval(f"dtu_{_slug(spec)}", ["dtu", "--root", str(args.dtu), "--shots",
+                                                     "16", "--estimator", name, *opts], out, reuse)
+        for r in rows:
+            r["estimator"] = spec
+        res["dtu"][0].extend(rows)
+        res["dtu"][1].extend(recs)
+    if args.ablation_estimator:
+        name, opts = parse_spec(args.ablation_estimator)
+        abl = [*lmo, "--estimator", name, *opts, "--shots", "32", "--limit",
+               str(args.ablation_limit)]
         for k in (1, 3, 5, 7):
             res["ablation"][f"K = {k}"] = run_eval(f"abl_k{k}", [*abl, "--top-k", str(k)], out,
                                                    reuse)
@@ -91,7 +115,7 @@ def _mean(rows, key):
 def main_table(main: dict) -> str:
     """Paper-style: one row per object (and the mean), ADD(S)-0.1d / Prj-5 per method and shots."""
     ests = list(main)
-    head = ["object"] + [f"{e} {s}-shot" for s in (16, 32) for e in ests]
+    head = ["object"] + [f"`{e}` {s}-shot" for s in (16, 32) for e in ests]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
              ]
     objs = sorted({r["object"] for rows, _ in main.values() for r in rows})
@@ -138,7 +162,7 @@ def _plt():
     return plt
 
 
-def fig_stage_residuals(recs: list[dict], path: Path) -> None:
+def fig_stage_residuals(recs: list[dict], path: Path, label: str = "cascade") -> None:
     """Error before refinement and after each stage (the paper's averaged-residual figure)."""
     plt = _plt()
     n = max((len(r["stages"]) for r in recs), default=0)
@@ -159,7 +183,7 @@ def fig_stage_residuals(recs: list[dict], path: Path) -> None:
         ax.set_ylabel(unit)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.suptitle("cascade on LM-O (32 shots): pose error per refinement stage", fontsize=10)
+    fig.suptitle(f"{label} on LM-O (32 shots): pose error per refinement stage", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -194,7 +218,7 @@ def fig_threshold_curves(main: dict, diameters: dict[int, float], path: Path,
 
 
 def fig_qualitative(recs: list[dict], lmo: Path, path: Path, shots: int = 32,
-                    per_object: int = 4) -> None:
+                    per_object: int = 4, label: str = "cascade") -> None:
     """Query crops with the true box (green) and the estimate (blue): best, median, worst."""
     import cv2
 
@@ -232,7 +256,7 @@ def fig_qualitative(recs: list[dict], lmo: Path, path: Path, shots: int = 32,
                          if r["proj"] is not None else f"obj {obj} {r['query']}\nno pose",
                          fontsize=7)
             ax.axis("off")
-    fig.suptitle("cascade, 32 shots: ground truth (green) and estimate (blue); "
+    fig.suptitle(f"{label}, 32 shots: ground truth (green) and estimate (blue); "
                  "best, second best, median, worst per object", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -261,10 +285,25 @@ def machine() -> str:
             f"Python {platform.python_version()}, no GPU")
 
 
+def command_line(args) -> str:
+    """The command that regenerates this report (options that differ from the defaults)."""
+    parts = ["python -m service.report"]
+    if list(args.estimators) != list(ESTIMATORS):
+        parts.append(f'--estimators "{",".join(args.estimators)}"')
+    for flag, value, default in (("--limit", args.limit, 50),
+                                 ("--ablation-limit", args.ablation_limit, 20),
+                                 ("--ablation-estimator", args.ablation_estimator, "cascade"),
+                                 ("--figure-estimator", args.figure_estimator, "cascade")):
+        if value != default:
+            parts.append(f"{flag} {value}")
+    return " ".join(parts)
+
+
 def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
     main = res["main"]
     all_rows = [r for rows, _ in main.values() for r in rows]
-    cascade_rows = main.get("cascade", ([], []))[0]
+    cascade_rows = [r for spec, (rows, _) in main.items() if spec.startswith("cascade")
+                    for r in rows]
     summary = [
         "Main table (ADD(S)-0.1d % / Prj-5 %), LM-O scene 2, objects 1, 5, 12, first "
         f"{args.limit} queries per object:", "", main_table(main), "",
@@ -272,12 +311,12 @@ def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
         "extent box corners):", "", markdown_table(res["dtu"][0]),
     ]
     if res["ablation"]:
-        summary += ["", "Ablation (cascade):", "",
+        summary += ["", f"Ablation (`{args.ablation_estimator}`):", "",
                     ablation_table(res["ablation"], args.ablation_limit)]
     figs = ["![per-stage error](fig_stage_residuals.png)",
             "![threshold curves](fig_threshold_curves.png)",
             "![qualitative](fig_qualitative.png)"]
-    cmd = "python -m service.report" + (f" --limit {args.limit}" if args.limit != 50 else "")
+    cmd = command_line(args)
     doc = "\n".join([
         "# Results", "",
         f"Generated by `{cmd}` on {machine()} in {minutes:.0f} min "
@@ -313,7 +352,12 @@ def main(argv=None) -> int:
     ap.add_argument("--dtu", type=Path, default=SHARED / "dtu_scan24")
     ap.add_argument("--limit", type=int, default=50, help="LM-O queries per object")
     ap.add_argument("--ablation-limit", type=int, default=20)
-    ap.add_argument("--estimators", type=lambda s: s.split(","), default=list(ESTIMATORS))
+    ap.add_argument("--estimators", type=lambda s: s.split(","), default=list(ESTIMATORS),
+                    help="comma-separated specs NAME[:KEY=VALUE;...] (options as in evaluate)")
+    ap.add_argument("--ablation-estimator", default="cascade",
+                    help="spec of the estimator ablated over K and stages ('' to skip)")
+    ap.add_argument("--figure-estimator", default="cascade",
+                    help="spec whose per-stage errors and qualitative grid are drawn")
     ap.add_argument("--regression-model-dir", type=Path, default=None,
                     help="an exported model with the regression head, for the ablation")
     ap.add_argument("--runs", type=Path, default=ROOT / "docs" / "eval" / "report")
@@ -328,10 +372,12 @@ def main(argv=None) -> int:
 
     diam = {o: bop.load_object(args.lmo, o).diameter for o in (1, 5, 12)}
     args.docs.mkdir(parents=True, exist_ok=True)
-    if "cascade" in res["main"]:
-        casc = [r for r in res["main"]["cascade"][1] if r["shots"] == 32]
-        fig_stage_residuals(casc, args.docs / "fig_stage_residuals.png")
-        fig_qualitative(res["main"]["cascade"][1], args.lmo, args.docs / "fig_qualitative.png")
+    fig_spec = args.figure_estimator if args.figure_estimator in res["main"] else None
+    if fig_spec:
+        casc = [r for r in res["main"][fig_spec][1] if r["shots"] == 32]
+        fig_stage_residuals(casc, args.docs / "fig_stage_residuals.png", fig_spec)
+        fig_qualitative(res["main"][fig_spec][1], args.lmo, args.docs / "fig_qualitative.png",
+                        label=fig_spec)
     fig_threshold_curves(res["main"], diam, args.docs / "fig_threshold_curves.png")
     minutes = (time.time() - t0) / 60
     meta = args.runs / "report_meta.json"

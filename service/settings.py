@@ -72,9 +72,9 @@ class Settings(BaseSettings):
 
     def estimator_extra(self) -> dict:
         """Estimator options: onnxruntime threads per worker (the cores shared between the
-        workers, spinning off when several share them) unless the JSON says otherwise."""
+        workers; no spinning, see service.cascade.onnx_runners) unless the JSON says otherwise."""
         cores = os.cpu_count() or 1
-        extra = {"threads": max(1, cores // self.workers), "spinning": self.workers == 1}
+        extra = {"threads": max(1, cores // self.workers), "spinning": False}
         extra.update(json.loads(self.estimator_options))
         return extra
 

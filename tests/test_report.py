@@ -19,7 +19,7 @@ def test_main_table_means_over_objects():
             "cascade": ([_row("cascade", 1, 16, 0.5, 0.5), _row("cascade", 5, 16, 0.0, 0.1)], [])}
     table = report.main_table(main)
     lines = table.splitlines()
-    assert lines[0].startswith("| object | nearest-view 16-shot | cascade 16-shot")
+    assert lines[0].startswith("| object | `nearest-view` 16-shot | `cascade` 16-shot")
     assert "| 1 ape | 10.0 / 20.0 | 50.0 / 50.0 |" in table
     assert lines[-1].startswith("| **mean** | 20.0 / 30.0 | 25.0 / 30.0 |")
 

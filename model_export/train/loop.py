@@ -184,6 +184,7 @@ def main(argv=None) -> None:
             model.save(out / "model.pt", provenance={
                 "data": "synthetic renders (model_export.synth, train split)",
                 "steps": step, "profile": args.profile, "modules": modules,
+                "warm_start": args.init,
                 "train_minutes": round((time.time() - t0) / 60, 1)})
             plot_curves(log_path, out / "curves.png")
     log_f.close()

@@ -12,6 +12,8 @@ class CascadeConfig:
     detect_max_sides: tuple[int, ...] = (320,)  # query long side(s) for detection, /32
     detector_supports: int = 16
     refiner_supports: int = 6
-    align: str = "exact"  # support crops turned to the query ("exact") or nearest rotation
+    # support views turned to the nearest prepared rotation, features cached per object
+    # ("nearest"), or cut and run through the feature network per query ("exact")
+    align: str = "nearest"
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128

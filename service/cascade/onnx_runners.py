@@ -1,8 +1,10 @@
 """onnxruntime implementation of `StageRunners`: one session per exported stage.
 
-Sessions are created once per process with explicit threading; with several
-workers sharing cores, spinning is turned off so idle threads do not steal
-them.  The optimised graphs are cached on disk beside a settable directory.
+Sessions are created once per process with explicit threading.  Spinning is
+off by default: each session owns a thread pool, and the cascade runs seven
+sessions back to back, so threads left spinning by one stage steal the cores
+of the next (measured: 360 ms a query with spinning, 210 ms without).  The
+optimised graphs are cached on disk beside a settable directory.
 """
 
 from __future__ import annotations
@@ -16,8 +18,11 @@ from .manifest import ModelManifest
 
 
 def session_options(threads: int | None, spinning: bool, cache: Path | None,
-                    name: str) -> ort.SessionOptions:
+                    name: str, arena: bool = False) -> ort.SessionOptions:
     so = ort.SessionOptions()
+    # Without the CPU arena, large activations go back to the allocator after each run
+    # instead of staying reserved per session (the arena's power-of-two growth doubled RSS).
+    so.enable_cpu_mem_arena = arena
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.inter_op_num_threads = 1
@@ -32,7 +37,8 @@ def session_options(threads: int | None, spinning: bool, cache: Path | None,
 
 class OnnxRunners:
     def __init__(self, manifest: ModelManifest, *, threads: int | None = None,
-                 spinning: bool = True, cache_dir: str | Path | None = None):
+                 spinning: bool = False, cache_dir: str | Path | None = None,
+                 arena: bool = False):
         self.manifest = manifest
         self.refiner_sizes = manifest.refiner_sizes
         cache = Path(cache_dir) if cache_dir else None
@@ -43,10 +49,10 @@ class OnnxRunners:
             cached = cache / f"{n}.opt.onnx" if cache else None
             if cached is not None and cached.is_file() and cached.stat().st_mtime >= \
                     path.stat().st_mtime:
-                src, opts = cached, session_options(threads, spinning, None, n)
+                src, opts = cached, session_options(threads, spinning, None, n, arena)
                 opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
             else:
-                src, opts = path, session_options(threads, spinning, cache, n)
+                src, opts = path, session_options(threads, spinning, cache, n, arena)
             self.sessions[n] = ort.InferenceSession(str(src), opts,
                                                     providers=["CPUExecutionProvider"])
         self._inputs = {n: [i.name for i in s.get_inputs()] for n, s in self.sessions.items()}

@@ -28,10 +28,11 @@ def model_dir() -> Path:
 
 
 @lru_cache(maxsize=4)
-def onnx_runners(path: str, threads: int | None, spinning: bool) -> OnnxRunners:
+def onnx_runners(path: str, threads: int | None, spinning: bool,
+                 arena: bool = False) -> OnnxRunners:
     """One set of sessions per process (and per model directory / thread setting)."""
     return OnnxRunners(load_manifest(path), threads=threads, spinning=spinning,
-                       cache_dir=os.environ.get("CAS6D_ORT_CACHE"))
+                       cache_dir=os.environ.get("CAS6D_ORT_CACHE"), arena=arena)
 
 
 class CascadeEstimator(Estimator):
@@ -110,13 +111,14 @@ class OnnxCascadeEstimator(CascadeEstimator):
     def check_ready(cls) -> None:
         """Load (and verify) the bundled models; raises with the reason when they are unusable."""
         with _lock:
-            onnx_runners(str(model_dir()), None, True)
+            onnx_runners(str(model_dir()), None, False)
 
     def make_runners(self) -> StageRunners:
         threads = self.options.extra.get("threads")
         with _lock:
             return onnx_runners(str(model_dir()), threads, bool(
-                self.options.extra.get("spinning", True)))
+                self.options.extra.get("spinning", False)),
+                bool(self.options.extra.get("arena", False)))
 
     def rotations_deg(self) -> tuple[float, ...]:
         return self.runners.manifest.rotations_deg
