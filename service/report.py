@@ -162,6 +162,16 @@ def _plt():
     return plt
 
 
+def _finish(fig, path: Path, title: str, fontsize: int = 10, dpi: int = 110) -> None:
+    """Title, layout, write the PNG and free the figure (every report figure ends so)."""
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title, fontsize=fontsize)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
 def fig_stage_residuals(recs: list[dict], path: Path, label: str = "cascade") -> None:
     """Error before refinement and after each stage (the paper's averaged-residual figure)."""
     plt = _plt()
@@ -183,10 +193,7 @@ def fig_stage_residuals(recs: list[dict], path: Path, label: str = "cascade") ->
         ax.set_ylabel(unit)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{label} on LM-O (32 shots): pose error per refinement stage", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, path, f"{label} on LM-O (32 shots): pose error per refinement stage")
 
 
 def fig_threshold_curves(main: dict, diameters: dict[int, float], path: Path,
@@ -211,10 +218,7 @@ def fig_threshold_curves(main: dict, diameters: dict[int, float], path: Path,
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"LM-O objects 1, 5, 12, {shots} shots", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, path, f"LM-O objects 1, 5, 12, {shots} shots")
 
 
 def fig_qualitative(recs: list[dict], lmo: Path, path: Path, shots: int = 32,
@@ -256,11 +260,8 @@ def fig_qualitative(recs: list[dict], lmo: Path, path: Path, shots: int = 32,
                          if r["proj"] is not None else f"obj {obj} {r['query']}\nno pose",
                          fontsize=7)
             ax.axis("off")
-    fig.suptitle(f"{label}, 32 shots: ground truth (green) and estimate (blue); "
-                 "best, second best, median, worst per object", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _finish(fig, path, f"{label}, 32 shots: ground truth (green) and estimate (blue); "
+            "best, second best, median, worst per object", fontsize=9, dpi=100)
 
 
 def _crop_around(img: np.ndarray, box_gt, box_est) -> np.ndarray:
