@@ -44,6 +44,8 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "shipped": ("shipped", 3, {}),
     "shipped-k1": ("shipped", 1, {}),
     "fast": ("shipped", 1, {"detect_max_sides": [256]}),
+    "shipped-spinning": ("shipped", 3, {"spinning": True}),
+    "shipped-arena": ("shipped", 3, {"arena": True}),
     "paper-arena": ("paper", 3, {"arena": True}),
 }
 STAGES = ("detector", "selector", "refiner", "total")
@@ -97,25 +99,20 @@ def _timed(fn) -> float:
 
 # ---------------------------------------------------------------- onnxruntime child
 def child(args) -> None:
-    """Time the ONNX profiles of one model directory; prints one JSON line."""
+    """Time one ONNX profile in this fresh process; prints one JSON line with its peak RSS."""
     os.environ["CAS6D_MODEL_DIR"] = args.model_dir
     support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
-    out = {}
-    extra0 = {"threads": args.threads}
-    prepared = None
-    for name in args.profiles.split(","):
-        _, k, opts = PROFILES[name]
-        extra = {**extra0, **opts, **({"prepared": prepared} if prepared else {})}
-        out[name], est = time_estimator("cascade", support, queries, k, extra, args.warmup)
-        prepared = est.prepared
-    out["peak_rss_mb"] = peak_rss_mb()
-    out["torch_imported"] = "torch" in sys.modules
-    print("BENCH " + json.dumps(out), flush=True)
+    _, k, opts = PROFILES[args.profiles]
+    row, _ = time_estimator("cascade", support, queries, k, {"threads": args.threads, **opts},
+                            args.warmup)
+    row["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    row["torch_imported"] = "torch" in sys.modules
+    print("BENCH " + json.dumps(row), flush=True)
 
 
-def run_child(model: str, profiles: list[str], args) -> dict:
+def run_child(model: str, profile: str, args) -> dict:
     cmd = [sys.executable, "-m", "service.bench", "--child", "--model-dir", model,
-           "--profiles", ",".join(profiles), "--queries", str(args.queries),
+           "--profiles", profile, "--queries", str(args.queries),
            "--warmup", str(args.warmup), "--object", str(args.object), "--shots",
            str(args.shots), "--root", str(args.root), "--threads", str(args.threads)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -191,17 +188,12 @@ def main(argv=None) -> int:
         by_model = {"shipped": args.model_dir, "paper": args.paper_model_dir}
         if any(PROFILES[n][0] == "paper" for n in names) and not by_model["paper"]:
             by_model["paper"] = str(paper_export(Path(tmp) / "paper"))
-        profiles, rss = {}, {}
-        for model, path in by_model.items():
-            mine = [n for n in names if PROFILES[n][0] == model]
-            if mine:
-                r = run_child(path, mine, args)
-                rss[model] = round(r["peak_rss_mb"], 1)
-                profiles.update({n: r[n] for n in mine})
+        # one fresh process per profile, so each peak RSS is that configuration's own
+        profiles = {n: run_child(by_model[PROFILES[n][0]], n, args) for n in names}
     result["profiles"] = profiles
-    # the serving process runs the shipped model; the paper profile's peak is reported apart
-    result["peak_rss_mb"] = rss.get("shipped", max(rss.values()))
-    result["peak_rss_mb_by_model"] = rss
+    # a serving process: the shipped model with the default runtime settings, at K = 3
+    serving = profiles.get("shipped") or next(iter(profiles.values()))
+    result["peak_rss_mb"] = serving["peak_rss_mb"]
     result["paper_weights"] = "untrained (timing only)" if not args.paper_model_dir else \
         args.paper_model_dir
 
@@ -246,14 +238,16 @@ def _torch_side(args, result: dict) -> dict | None:
 
 
 def _print_table(r: dict) -> None:
-    print(f"{'profile':<12} {'K':>2} " + " ".join(f"{s + ' p50/p95':>20}" for s in STAGES))
+    print(f"{'profile':<16} {'K':>2} " + " ".join(f"{s + ' p50/p95':>20}" for s in STAGES)
+          + f" {'peak RSS':>10}")
     rows = dict(r["profiles"])
     if "torch" in r:
         rows["shipped/torch"] = r["torch"]
     for name, row in rows.items():
         cells = [f"{row['stages'][s]['p50_ms']:>9.0f}/{row['stages'][s]['p95_ms']:<8.0f} ms"
                  for s in STAGES]
-        print(f"{name:<12} {row['k']:>2} " + " ".join(f"{c:>20}" for c in cells))
+        rss = f"{row['peak_rss_mb']:.0f} MB" if "peak_rss_mb" in row else "-"
+        print(f"{name:<16} {row['k']:>2} " + " ".join(f"{c:>20}" for c in cells) + f" {rss:>10}")
     for key in ("onnx_over_torch", "peak_rss_mb", "refiner_gflop", "refiner_gflops_per_s",
                 "gemm_gflops_per_s", "refiner_over_gemm"):
         if key in r:
