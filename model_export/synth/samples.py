@@ -73,7 +73,10 @@ class SynthConfig:
     recolor_prob: float = 0.2  # asset meshes re-painted plain for a group
     canvas: int = 512  # query image size (detector canvas; selector/refiner source image)
     focal: tuple = (0.7, 1.8)  # query focal / canvas
-    query_scale_log2: tuple = (-0.5, 1.2)  # object size in the query / support crop size
+    # object size in the query / support crop size: 0.41-2 (50-240 px on the 512 canvas).
+    # Benchmark-style photos hold small objects (LM-O: 45-120 px in 640x480); the earlier
+    # (-0.5, 1.2) left every LM-O object at or below the smallest size trained on.
+    query_scale_log2: tuple = (-1.3, 1.0)
     sphere_view_prob: float = 0.1  # query viewpoint from anywhere, not the support band
     distractors: tuple = (2, 3)  # inclusive range
     occluder_prob: float = 0.7

@@ -37,7 +37,13 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--workers", type=int, default=1, help="DataLoader workers per module")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (AMX CPUs)")
+    ap.add_argument("--bf16", action="store_true",
+                    help="bf16 autocast (AMX CPUs: 2-3x faster steps here)")
+    ap.add_argument("--refiner-fresh", type=float, default=0.5,
+                    help="share of stage-2/3 training samples started from the true pose "
+                         "perturbed inside that stage's range (validation always chains)")
+    ap.add_argument("--refiner-loss", default="disentangled", choices=["disentangled", "joint"],
+                    help="point distance per pose component, or of the full predicted pose")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--ckpt-every", type=int, default=100)
@@ -78,7 +84,8 @@ def validate(model: Cas6D, modules, args, batches: int) -> dict:
         for m in modules:
             it = iter(torch_loader(m, args.seed + 999, _batch_sizes(args.batch)[m], 0,
                                    split="val"))
-            stats = [OBJECTIVES[m](model, next(it))[1] for _ in range(batches)]
+            kw = {"fresh": 0.0} if m == "refiner" else {}  # the real cascade: stages chain
+            stats = [OBJECTIVES[m](model, next(it), **kw)[1] for _ in range(batches)]
             for k in stats[0]:
                 out[f"val_{m}_{k}"] = float(np.mean([s[k] for s in stats]))
     model.train()
@@ -150,12 +157,14 @@ def main(argv=None) -> None:
     model.train()
     autocast = torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else nullcontext()
     acc: dict[str, list] = {}
+    train_kw = {"refiner": {"fresh": args.refiner_fresh,
+                            "disentangle": args.refiner_loss == "disentangled"}}
     while step < args.steps and (time.time() - t0) / 60 < args.time_limit:
         opt.zero_grad(set_to_none=True)
         for m in modules:
             batch = next(loaders[m])
             with autocast:
-                loss, stats = OBJECTIVES[m](model, batch)
+                loss, stats = OBJECTIVES[m](model, batch, **train_kw.get(m, {}))
             loss.backward()
             for k, v in stats.items():
                 acc.setdefault(f"{m}_{k}", []).append(v)

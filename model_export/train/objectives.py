@@ -6,6 +6,13 @@ over all (view, rotation) pairs, L1 on the residual angle of the true pair.
 Refiner: per stage, the point distance of design §5 between the cube moved by
 the predicted and by the true pose (plus a small cross-entropy on the true
 bin) and a confidence target; stages run in sequence with the pose detached.
+The point distance is taken per pose component (rotation, offset, scale), each
+applied with the true values of the others, so that depth errors do not drown
+the rotation and offset gradients.
+A later stage only sees the previous stage's output part of the time: the
+other samples start from the true pose moved by a random residual inside that
+stage's own range, so stages 2 and 3 learn the fine corrections their halved
+ranges are for even while stage 1 still leaves larger errors.
 """
 
 from __future__ import annotations
@@ -16,13 +23,15 @@ import torch.nn.functional as F
 
 from service.cascade.pipeline import stage_inputs
 from service.geometry import CROP_SIZE
-from service.geometry.cascade import cube_points
+from service.geometry.cascade import cube_points, pose_update, stage_camera
 
 from ..nets import Cas6D
 from ..nets.losses import apply_residual, bin_targets, point_loss
 
 STRIDE = 8
 CONF_THRESHOLD = 0.1  # point distance (object radii) under which a candidate counts as right
+FRESH_FRACTION = 0.5  # share of stage-2/3 samples started from a fresh in-range perturbation
+FRESH_EXTENT = 0.9  # fresh residual components are uniform in ±FRESH_EXTENT · stage range
 
 
 def _chw(images: np.ndarray) -> torch.Tensor:
@@ -92,8 +101,37 @@ def selector_loss(model: Cas6D, b: dict):
                   "res_err_deg": float(np.degrees(l_res.item()))}
 
 
-def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None):
+def perturb_in_range(pose_gt: np.ndarray, K_crop: np.ndarray, ranges: np.ndarray,
+                     rng: np.random.Generator, extent: float = FRESH_EXTENT) -> np.ndarray:
+    """The true pose (query crop camera) moved by a residual drawn uniformly inside a stage's
+    ranges, applied in the stage camera exactly as the refiner applies its own output."""
+    cam = stage_camera(K_crop, pose_gt, CROP_SIZE)
+    residual = rng.uniform(-1.0, 1.0, 6) * extent * np.asarray(ranges, float)
+    return cam.pose_from_crop(pose_update(cam.pose_to_crop(pose_gt), residual, cam.K))
+
+
+COMPONENTS = ((0, 3), (3, 5), (5, 6))  # rotation, image-plane offset, log2 scale
+
+
+def disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts):
+    """Point distance per pose component: each group of predicted components is applied with
+    the true values of the others.  A depth error of a few tenths of a radius otherwise
+    dominates every point's distance, and the norm then hands the rotation and offset
+    outputs almost no gradient (seen: after 1,800 joint steps the refiner turned poses by
+    ~1° on synthetic data while correcting scale)."""
+    losses = []
+    for lo, hi in COMPONENTS:
+        mixed = torch.cat([target[:, :lo], residual[:, lo:hi], target[:, hi:]], 1)
+        losses.append(point_loss(apply_residual(pose_stage, mixed, K_stage), true_stage, pts))
+    return torch.stack(losses).sum()
+
+
+def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None,
+                 fresh: float = FRESH_FRACTION, rng: np.random.Generator | None = None,
+                 disentangle: bool = True, record: list | None = None):
+    """`record`, when given, receives (stage, predicted residual, true residual) per stage."""
     cfg = model.cfg.refiner
+    rng = rng if rng is not None else np.random.default_rng(int(torch.randint(2**31, ())))
     bsz, v = b["supports"].shape[:2]
     q = _chw(b["query"])
     sup = _chw(b["supports"].reshape(-1, *b["supports"].shape[2:]))
@@ -104,6 +142,10 @@ def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None):
     poses = [p for p in b["pose_init"]]
     total, stats = 0.0, {}
     for s, stage in enumerate(model.refiner.stages):
+        if s > 0 and fresh > 0:
+            ranges = stage.ranges.numpy()
+            poses = [perturb_in_range(b["pose_gt"][i], b["query_K"][i], ranges, rng)
+                     if rng.random() < fresh else poses[i] for i in range(bsz)]
         inputs = [stage_inputs(poses[i], b["query_K"][i], b["support_K"][i],
                                b["support_poses"][i], stage.n, CROP_SIZE) for i in range(bsz)]
         qg = torch.from_numpy(np.stack([x.query_grid for x in inputs]))
@@ -115,7 +157,8 @@ def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None):
                                             for i, x in enumerate(inputs)])).float()
         true_stage = apply_residual(pose_stage.double(), target.double(), K_stage.double()).float()
         pred = apply_residual(pose_stage, residual, K_stage)
-        l_pts = point_loss(pred, true_stage, pts)
+        l_pts = (disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts)
+                 if disentangle else point_loss(pred, true_stage, pts))
         loss = cfg.stage_weights[s] * l_pts
         if cfg.head == "bins":
             clipped = torch.maximum(torch.minimum(target, stage.ranges), -stage.ranges)
@@ -131,6 +174,8 @@ def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None):
         stats[f"s{s + 1}_before"] = float(before.median())
         stats[f"s{s + 1}_after"] = float(dist.median())
         res_np = residual.detach().double().numpy()
+        if record is not None:
+            record.append((s, res_np, target.double().numpy()))
         poses = [x.apply(res_np[i]) for i, x in enumerate(inputs)]
     stats["loss"] = total.item()
     return total, stats

@@ -49,3 +49,48 @@ def test_point_loss_and_bins():
     centres = torch.linspace(-1, 1, 5)[None].expand(6, 5)
     idx = bin_targets(torch.tensor([[0.1, 0.6, -1.0, 2.0, -0.3, 0.0]]), centres)
     assert idx.tolist() == [[2, 3, 0, 4, 1, 2]]
+
+
+def test_fresh_perturbation_stays_inside_the_stage_range():
+    """Stage-2/3 training starts: the residual back to the truth is inside that stage's range
+    (so its bins can express it) and is not trivially zero."""
+    from model_export.nets.config import CPU
+    from model_export.train.objectives import perturb_in_range
+    from service.cascade.pipeline import stage_inputs
+
+    rng = np.random.default_rng(3)
+    K = g.crop_intrinsics(300.0)
+    sup_K, sup_poses = K[None], g.make_pose(np.eye(3), [0, 0, 5.0])[None]
+    for stage in (1, 2):
+        ranges = np.asarray(CPU.refiner.ranges(stage))
+        worst = np.zeros(6)
+        for _ in range(50):
+            gt = g.make_pose(g.random_rotation(rng), [*rng.uniform(-0.3, 0.3, 2), 5.0])
+            start = perturb_in_range(gt, K, ranges, rng)
+            target = stage_inputs(start, K, sup_K, sup_poses, 4, g.CROP_SIZE).target(gt)
+            worst = np.maximum(worst, np.abs(target) / ranges)
+        assert (worst < 1.0).all(), worst  # every component reachable by the stage's bins
+        assert (worst > 0.5).all(), worst  # and the draws span the range
+
+
+def test_disentangled_point_loss_isolates_each_component():
+    """Zero at the truth; with one component wrong it equals the full point loss, so each
+    output is judged by its own effect on the cube."""
+    from model_export.train.objectives import disentangled_point_loss
+
+    rng = np.random.default_rng(5)
+    K = torch.tensor(np.stack([g.crop_intrinsics(300.0)] * 4))
+    pose = torch.tensor(np.stack([g.make_pose(g.random_rotation(rng), [0, 0, 5.0])
+                                  for _ in range(4)]))
+    target = torch.tensor(rng.uniform(-0.2, 0.2, (4, 6)))
+    truth = apply_residual(pose, target, K)
+    pts = torch.tensor(rng.uniform(-1, 1, (27, 3)))
+    zero = disentangled_point_loss(pose, target, target, K, truth, pts)
+    assert float(zero) < 1e-9
+    for lo, hi in ((0, 3), (3, 5), (5, 6)):
+        wrong = target.clone()
+        wrong[:, lo:hi] += 0.1
+        full = point_loss(apply_residual(pose, wrong, K), truth, pts)
+        split = disentangled_point_loss(pose, wrong, target, K, truth, pts)
+        assert float(full) > 1e-3
+        assert float(split) == pytest.approx(float(full), rel=1e-9)

@@ -1,0 +1,122 @@
+"""What a checkpoint has learned, per output, on held-out synthetic objects and on LM-O.
+
+    python -m model_export.diagnose --checkpoint runs/bf16/model.pt
+
+Refiner: per stage and pose component (rotation, image-plane offset, log2 scale), the mean
+size of the predicted residual against the true one and their correlation, on chained
+validation batches; a stage that predicts ~0 for a component has not learned it.
+Detector: on LM-O queries, how often the heat-map peak is within one stride-8 cell of the
+true centre, and the predicted object size at the true cell over the true size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from service.cascade import CascadeConfig, prepare_support
+from service.cascade.pipeline import CascadePipeline, resize_for_detection
+from service.cascade.prepare import to_chw
+from service.datasets.bop import prepare_task
+from service.geometry import CROP_FILL, CROP_SIZE
+
+from .nets import Cas6D
+from .runners_torch import TorchRunners
+from .train.data import torch_loader
+from .train.objectives import COMPONENTS, refiner_loss
+
+NAMES = ("rotation", "offset", "scale")
+
+
+def refiner_report(model: Cas6D, batches: int, seed: int = 999) -> list[dict]:
+    """Per stage and component: mean |predicted|, mean |true| residual and their correlation."""
+    record: list = []
+    it = iter(torch_loader("refiner", seed, 8, 0, split="val"))
+    with torch.no_grad():
+        for _ in range(batches):
+            refiner_loss(model, next(it), fresh=0.0, record=record)
+    recs: dict[int, list] = {}
+    targets: dict[int, list] = {}
+    for s, pred, true in record:
+        recs.setdefault(s, []).append(pred)
+        targets.setdefault(s, []).append(true)
+    rows = []
+    for s in sorted(recs):
+        pred, true = np.concatenate(recs[s]), np.concatenate(targets[s])
+        for name, (lo, hi) in zip(NAMES, COMPONENTS, strict=True):
+            p, t = pred[:, lo:hi].ravel(), true[:, lo:hi].ravel()
+            scale = np.degrees(1.0) if name == "rotation" else 1.0
+            rows.append({"stage": s + 1, "component": name,
+                         "mean_abs_pred": float(np.abs(p).mean() * scale),
+                         "mean_abs_true": float(np.abs(t).mean() * scale),
+                         "corr": float(np.corrcoef(p, t)[0, 1]) if p.std() > 0 else 0.0})
+    return rows
+
+
+def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
+                    sides=(320,)) -> list[dict]:
+    runners, cfg = TorchRunners(model), CascadeConfig()
+    pipe = CascadePipeline(runners, cfg)
+    rows = []
+    for obj in objects:
+        task = prepare_task(root, 2, obj, shots, limit=limit)
+        prep = prepare_support(task.support, runners, cfg)
+        kernels = prep.rot_f8[prep.order[: cfg.detector_supports], pipe._upright(prep)]
+        for side in sides:
+            near, ratio = [], []
+            for q in task.queries:
+                small, a = resize_for_detection(q.read_image(), side)
+                heat, log2s, _ = runners.detect(runners.features(to_chw(small[None]))[0], kernels)
+                h = heat[0]
+                c = ((q.bbox_obj[:2] + q.bbox_obj[2:]) / 2 + 0.5) * a - 0.5
+                i = min(int(c[1] // 8), h.shape[0] - 1)
+                j = min(int(c[0] // 8), h.shape[1] - 1)
+                pi, pj = np.unravel_index(int(np.argmax(h)), h.shape)
+                near.append(abs(pi - i) <= 1 and abs(pj - j) <= 1)
+                true_px = float(np.linalg.norm(q.bbox_obj[2:] - q.bbox_obj[:2])) * a
+                ratio.append(2.0 ** float(log2s[0, i, j]) * CROP_FILL * CROP_SIZE / true_px)
+            rows.append({"object": obj, "side": side, "n": len(near),
+                         "peak_within_1_cell": float(np.mean(near)),
+                         "median_size_ratio_at_true_cell": float(np.median(ratio))})
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--val-batches", type=int, default=8)
+    ap.add_argument("--lmo", default="../shared/data/lmo")
+    ap.add_argument("--objects", default="1,5,12")
+    ap.add_argument("--shots", type=int, default=32)
+    ap.add_argument("--limit", type=int, default=20)
+    ap.add_argument("--sides", default="320")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model, _ = Cas6D.load(args.checkpoint)
+    model.eval()
+    ref = refiner_report(model, args.val_batches)
+    print("| stage | component | mean abs predicted | mean abs true | correlation |")
+    print("|---|---|---|---|---|")
+    for r in ref:
+        print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
+              f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
+    det = detector_report(model, args.lmo, [int(o) for o in args.objects.split(",")],
+                          args.shots, args.limit, tuple(int(s) for s in args.sides.split(",")))
+    print("\n| object | detection side | n | peak within 1 cell % | size ratio at true cell |")
+    print("|---|---|---|---|---|")
+    for r in det:
+        print(f"| {r['object']} | {r['side']} | {r['n']} | {100 * r['peak_within_1_cell']:.0f} | "
+              f"{r['median_size_ratio_at_true_cell']:.2f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"checkpoint": args.checkpoint, "refiner": ref, "detector": det}, f,
+                      indent=1)
+
+
+if __name__ == "__main__":
+    main()
