@@ -17,3 +17,8 @@ class CascadeConfig:
     align: str = "nearest"
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128
+    # best of K: keep the order the candidates came in, the selector's score or the
+    # initialiser's own ranking ("initial"), or sort by the refiner's confidence
+    # ("confidence"). "initial" is the default while the confidence head ranks worse
+    # (LM-O, shipped cpu-2: K=3 median rotation error 76° by confidence, 51° for K=1)
+    rank: str = "initial"

@@ -223,7 +223,7 @@ class CascadePipeline:
         if stages > 0:
             self.refine(prep, image, K, cands, stages)
         timing["refiner"] = _ms(t2)
-        if stages > 0:
+        if stages > 0 and self.cfg.rank == "confidence":
             cands.sort(key=lambda c: -c.confidence)
         timing["total"] = _ms(t0)
         return {"detection": det, "candidates": cands, "timing_ms": timing}

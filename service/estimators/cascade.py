@@ -48,7 +48,10 @@ class CascadeEstimator(Estimator):
             detect_max_sides=tuple(extra.get("detect_max_sides", base.detect_max_sides)),
             align=extra.get("align", base.align),
             rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
+            rank=extra.get("rank", base.rank),
         )
+        if cfg.rank not in ("confidence", "initial"):
+            raise ValueError(f"option rank must be 'confidence' or 'initial', got {cfg.rank!r}")
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
         # init="template": the classical detector + retrieval of `nearest-view` proposes the

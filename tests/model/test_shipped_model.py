@@ -102,3 +102,25 @@ def test_pipeline_onnx_equals_torch_on_20_queries(backends, tasks):
             assert np.linalg.norm(po[:, 3] - pt[:, 3]) < 0.005 * np.linalg.norm(pt[:, 3])
             n += 1
     assert n == 20
+
+
+def test_best_of_k_ranking_modes(backends, tasks):
+    """rank="initial" keeps the selector's order; rank="confidence" sorts by the refiner's
+    confidence; the same refined candidates either way."""
+    from service.cascade import CascadeConfig
+    from service.support import read_image
+
+    onnx_r = backends[0]
+    task = tasks[5]
+    prep = prepare_support(task.support, onnx_r)
+    image, K = read_image(task.queries[1].image_path), task.queries[1].K
+    runs = {r: CascadePipeline(onnx_r, CascadeConfig(rank=r)).run(prep, image, K)["candidates"]
+            for r in ("initial", "confidence")}
+    logits = [c.select_logit for c in runs["initial"]]
+    assert logits == sorted(logits, reverse=True) and len(logits) == 3
+    conf = [c.confidence for c in runs["confidence"]]
+    assert conf == sorted(conf, reverse=True)
+    key = lambda c: c.view  # noqa: E731
+    for a, b in zip(sorted(runs["initial"], key=key), sorted(runs["confidence"], key=key),
+                    strict=True):
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
