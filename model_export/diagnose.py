@@ -26,7 +26,7 @@ from service.geometry import CROP_FILL, CROP_SIZE
 from .nets import Cas6D
 from .runners_torch import TorchRunners
 from .train.data import torch_loader
-from .train.objectives import COMPONENTS, refiner_loss
+from .train.objectives import COMPONENTS, STRIDE, refiner_loss
 
 NAMES = ("rotation", "offset", "scale")
 
@@ -64,7 +64,7 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit)
         prep = prepare_support(task.support, runners, cfg)
-        kernels = prep.rot_f8[prep.order[: cfg.detector_supports], pipe._upright(prep)]
+        kernels = pipe.detector_kernels(prep)
         for side in sides:
             near, ratio = [], []
             for q in task.queries:
@@ -72,8 +72,8 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
                 heat, log2s, _ = runners.detect(runners.features(to_chw(small[None]))[0], kernels)
                 h = heat[0]
                 c = ((q.bbox_obj[:2] + q.bbox_obj[2:]) / 2 + 0.5) * a - 0.5
-                i = min(int(c[1] // 8), h.shape[0] - 1)
-                j = min(int(c[0] // 8), h.shape[1] - 1)
+                i = min(int(c[1] // STRIDE), h.shape[0] - 1)
+                j = min(int(c[0] // STRIDE), h.shape[1] - 1)
                 pi, pj = np.unravel_index(int(np.argmax(h)), h.shape)
                 near.append(abs(pi - i) <= 1 and abs(pj - j) <= 1)
                 true_px = float(np.linalg.norm(q.bbox_obj[2:] - q.bbox_obj[:2])) * a

@@ -18,6 +18,7 @@ import torch
 from ..nets import Cas6D
 from ..nets.config import PROFILES
 from .data import torch_loader
+from .loop import _batch_sizes
 from .objectives import OBJECTIVES
 
 
@@ -30,7 +31,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = Cas6D(PROFILES[args.profile]).train()
-    sizes = {k: int(v) for k, v in (p.split("=") for p in args.batch.split(","))}
+    sizes = _batch_sizes(args.batch)
     print("| module | batch | data s | float32 fwd+bwd s | bf16 fwd+bwd s | speed-up |")
     print("|---|---|---|---|---|---|")
     for m, size in sizes.items():

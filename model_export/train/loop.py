@@ -38,7 +38,7 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--workers", type=int, default=1, help="DataLoader workers per module")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--bf16", action="store_true",
-                    help="bf16 autocast (AMX CPUs: 2-3x faster steps here)")
+                    help="bf16 autocast (AMX CPUs: 1.6-1.8x per batch here, train.bench)")
     ap.add_argument("--refiner-fresh", type=float, default=0.5,
                     help="share of stage-2/3 training samples started from the true pose "
                          "perturbed inside that stage's range (validation always chains)")

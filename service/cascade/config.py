@@ -22,3 +22,7 @@ class CascadeConfig:
     # ("confidence"). "initial" is the default while the confidence head ranks worse
     # (LM-O, shipped cpu-2: K=3 median rotation error 76° by confidence, 51° for K=1)
     rank: str = "initial"
+
+    def __post_init__(self) -> None:
+        if self.rank not in ("confidence", "initial"):
+            raise ValueError(f"option rank must be 'confidence' or 'initial', got {self.rank!r}")

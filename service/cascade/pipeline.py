@@ -120,8 +120,12 @@ class CascadePipeline:
         self.cfg = cfg or CascadeConfig()
 
     # ---- stages ----
+    def detector_kernels(self, prep: PreparedSupport) -> np.ndarray:
+        """Stride-8 features of the upright crops of the first supports (FPS order)."""
+        return prep.rot_f8[prep.order[: self.cfg.detector_supports], self._upright(prep)]
+
     def detect(self, prep: PreparedSupport, image: np.ndarray) -> Detection:
-        kernels = prep.rot_f8[prep.order[: self.cfg.detector_supports], self._upright(prep)]
+        kernels = self.detector_kernels(prep)
         best = None
         for side in self.cfg.detect_max_sides:
             small, a = resize_for_detection(image, side)

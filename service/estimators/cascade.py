@@ -50,8 +50,6 @@ class CascadeEstimator(Estimator):
             rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
             rank=extra.get("rank", base.rank),
         )
-        if cfg.rank not in ("confidence", "initial"):
-            raise ValueError(f"option rank must be 'confidence' or 'initial', got {cfg.rank!r}")
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
         # init="template": the classical detector + retrieval of `nearest-view` proposes the
