@@ -25,16 +25,18 @@ from service.geometry import CROP_FILL, CROP_SIZE
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners
-from .train.data import torch_loader
+from .train.data import parse_synth, torch_loader
 from .train.objectives import COMPONENTS, STRIDE, refiner_loss
 
 NAMES = ("rotation", "offset", "scale")
 
 
-def refiner_report(model: Cas6D, batches: int, seed: int = 999) -> list[dict]:
-    """Per stage and component: mean |predicted|, mean |true| residual and their correlation."""
+def refiner_report(model: Cas6D, batches: int, seed: int = 999,
+                   synth: dict | None = None) -> list[dict]:
+    """Per stage and component: mean |predicted|, mean |true| residual and their correlation.
+    `synth` overrides the validation stream's SynthConfig (e.g. only textured objects)."""
     record: list = []
-    it = iter(torch_loader("refiner", seed, 8, 0, split="val"))
+    it = iter(torch_loader("refiner", seed, 8, 0, split="val", synth=synth))
     with torch.no_grad():
         for _ in range(batches):
             refiner_loss(model, next(it), fresh=0.0, record=record)
@@ -93,20 +95,25 @@ def main(argv=None) -> None:
     ap.add_argument("--shots", type=int, default=32)
     ap.add_argument("--limit", type=int, default=20)
     ap.add_argument("--sides", default="320")
+    ap.add_argument("--synth", default="",
+                    help="SynthConfig overrides of the refiner's validation objects, e.g. "
+                         "'mesh_prob=1,recolor_prob=0' (textured asset meshes only)")
+    ap.add_argument("--skip-detector", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     model, _ = Cas6D.load(args.checkpoint)
     model.eval()
-    ref = refiner_report(model, args.val_batches)
+    ref = refiner_report(model, args.val_batches, synth=parse_synth(args.synth))
     print("| stage | component | mean abs predicted | mean abs true | correlation |")
     print("|---|---|---|---|---|")
     for r in ref:
         print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
               f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
-    det = detector_report(model, args.lmo, [int(o) for o in args.objects.split(",")],
-                          args.shots, args.limit, tuple(int(s) for s in args.sides.split(",")))
+    det = [] if args.skip_detector else detector_report(
+        model, args.lmo, [int(o) for o in args.objects.split(",")], args.shots, args.limit,
+        tuple(int(s) for s in args.sides.split(",")))
     print("\n| object | detection side | n | peak within 1 cell % | size ratio at true cell |")
     print("|---|---|---|---|---|")
     for r in det:

@@ -6,8 +6,12 @@ same NumPy orchestration over these runners and over onnxruntime sessions.
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import numpy as np
 import torch
+
+from service.cascade.config import refiner_matching
 
 from .nets import Cas6D
 
@@ -20,6 +24,7 @@ class TorchRunners:
     def __init__(self, model: Cas6D):
         self.model = model.eval()
         self.refiner_sizes = tuple(model.cfg.refiner.volume_sizes)
+        self.refiner_match = refiner_matching(asdict(model.cfg.refiner))
 
     @torch.inference_mode()
     def features(self, images):
@@ -35,7 +40,7 @@ class TorchRunners:
                                                             _t(view_dirs)))
 
     @torch.inference_mode()
-    def refine(self, stage, query_map, support_maps, query_grid, support_grid):
+    def refine(self, stage, query_map, support_maps, query_grid, support_grid, *match_grids):
         out = self.model.refiner.stages[stage](_t(query_map), _t(support_maps), _t(query_grid),
-                                               _t(support_grid))
+                                               _t(support_grid), *map(_t, match_grids))
         return tuple(o.numpy() for o in out)

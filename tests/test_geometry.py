@@ -403,6 +403,44 @@ def test_volume_grid_centre_and_extent():
     assert np.all(behind == -4)
 
 
+def test_rotation_hypotheses_and_their_cubes():
+    """Hypothesis h is rotation component h // bins alone at bin centre h % bins; its cube is
+    the stage cube of the pose turned by it, so the query grid does not move and the cube
+    under the true residual is the cube of the true pose."""
+    from service.geometry.cascade import (
+        hypothesis_points,
+        pose_update,
+        rotation_hypotheses,
+        sampling_grid,
+        volume_points,
+    )
+
+    hyps = rotation_hypotheses(0.5, 4)
+    assert hyps.shape == (12, 3)
+    np.testing.assert_allclose(hyps[:4, 0], [-0.5, -1 / 6, 1 / 6, 0.5])
+    np.testing.assert_allclose(hyps[4:8, 1], [-0.5, -1 / 6, 1 / 6, 0.5])
+    assert np.count_nonzero(hyps, axis=1).max() == 1
+    K = g.crop_intrinsics(150.0)
+    pose = g.make_pose(g.rot_x(0.4) @ g.rot_y(-0.2), [0, 0, 5.0])
+    omegas = np.array([[0, 0, 0], [0.1, -0.2, 0.05], [0, 0, np.pi / 2]])
+    pts = hypothesis_points(pose, 3, omegas)
+    assert pts.shape == (3, 27, 3)
+    np.testing.assert_allclose(pts[0], volume_points(pose, 3), atol=1e-12)
+    for h, w in enumerate(omegas):
+        turned = pose_update(pose, np.r_[w, 0, 0, 0], K)
+        np.testing.assert_allclose(pts[h], volume_points(turned, 3), atol=1e-12)
+        # seen from the query under its own hypothesis, every cube is the same
+        np.testing.assert_allclose(sampling_grid(pts[h], K, turned, 128),
+                                   sampling_grid(pts[0], K, pose, 128), atol=1e-5)
+    # a quarter turn about the viewing axis maps the cube's x axis onto its y axis
+    step = volume_points(pose, 3)[1] - volume_points(pose, 3)[0]
+    turned_step = pts[2][1] - pts[2][0]
+    np.testing.assert_allclose(pose[:, :3] @ step, [2 / 3, 0, 0], atol=1e-12)
+    R2 = pose_update(pose, [0, 0, np.pi / 2, 0, 0, 0], K)[:, :3]
+    np.testing.assert_allclose(R2 @ turned_step, [2 / 3, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(pose[:, :3] @ turned_step, [0, -2 / 3, 0], atol=1e-12)
+
+
 def test_fundamental_matrix_epipolar_constraint():
     K1 = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     K2 = np.array([[700.0, 0, 300], [0, 650, 200], [0, 0, 1]])
@@ -413,3 +451,18 @@ def test_fundamental_matrix_epipolar_constraint():
     u2 = np.c_[g.project_points(K2, P2, x), np.ones(20)]
     F = g.fundamental_matrix(K1, P1, K2, P2)
     assert np.abs(np.einsum("ni,ij,nj->n", u2, F, u1)).max() < 1e-9 * np.abs(F).max() * 1e6
+
+
+def test_refiner_matching_read_from_the_model_config():
+    """Both back ends build the matching grids from the config the model was saved with; a
+    config from before matching existed gives none."""
+    from service.cascade.config import refiner_matching
+
+    old = {"volume_sizes": [8, 16, 32], "bins": [16, 8, 4], "range_rot": 0.5, "anneal": 0.5}
+    assert refiner_matching(old) == (None, None, None)
+    spec = refiner_matching({**old, "match_sizes": [6, 8, 0]})
+    assert spec[2] is None
+    (m1, h1), (m2, h2) = spec[:2]
+    assert (m1, m2) == (6, 8)
+    assert h1.shape == (48, 3) and h2.shape == (24, 3)
+    assert h1.max() == pytest.approx(0.5) and h2.max() == pytest.approx(0.25)

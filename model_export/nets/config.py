@@ -49,6 +49,13 @@ class RefinerConfig:
     range_scale: float = 0.3
     anneal: float = 0.5  # r_{s+1} = anneal * r_s
     head: str = "bins"  # "bins" or "regression"
+    # two extra volume channels: cosine of the query feature with the support mean and the
+    # mean of its cosines with each support (the matching cost the 3D CNN must otherwise build
+    # from the concatenation); checkpoints written before it existed load with False
+    similarity: bool = True
+    # per stage, the edge of the cube compared with the query under each rotation-bin
+    # hypothesis (0 or absent: no matching); the match scores add to the rotation logits
+    match_sizes: tuple[int, ...] = (8, 8, 8)
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     ce_weight: float = 0.1
 
@@ -83,13 +90,14 @@ class ModelConfig:
             feature=FeatureConfig(**tup(d["feature"])),
             detector=DetectorConfig(**tup(d["detector"])),
             selector=SelectorConfig(**tup(d["selector"])),
-            refiner=RefinerConfig(**tup(d["refiner"])),
+            refiner=RefinerConfig(**{"similarity": False, "match_sizes": (),
+                                     **tup(d["refiner"])}),
         )
 
 
 PAPER = ModelConfig()
 CPU = ModelConfig(
     name="cpu",
-    refiner=RefinerConfig(volume_sizes=(8, 16, 32), bins=(16, 8, 4)),
+    refiner=RefinerConfig(volume_sizes=(8, 16, 32), bins=(16, 8, 4), match_sizes=(6, 8, 8)),
 )
 PROFILES = {"paper": PAPER, "cpu": CPU}

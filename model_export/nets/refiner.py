@@ -5,7 +5,11 @@ network only samples: query and support maps are read at the projections of
 the stage cube's cells, supports are aggregated by mean and variance, and a
 3D CNN reduces the volume to 4³.  Each pose component is classified into bins
 over ±range and decoded by expectation (or regressed, with `head="regression"`);
-a confidence logit ranks the K candidates.
+a confidence logit ranks the K candidates.  With `match_sizes`, each rotation bin is also
+scored directly: the supports are re-sampled with the current pose turned by that bin's
+rotation and compared with the query (`match_logits`), so the stage need not discover the
+direction of a misalignment from a single volume.  With `similarity` the volume also carries the
+query's cosine with the support mean and with each support (averaged): the alignment cue.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from torch import nn
 
 from .backbone import group_norm
 from .config import RefinerConfig
+
+MATCH_CHANNELS = 16
 
 
 def _conv3d(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -29,9 +35,22 @@ class RefinerStage(nn.Module):
         self.n = cfg.volume_sizes[stage]
         self.bins = cfg.bins[stage]
         self.regression = cfg.head == "regression"
+        self.similarity = cfg.similarity
+        self.matching = s_match = (not self.regression and stage < len(cfg.match_sizes)
+                                   and cfg.match_sizes[stage] > 0)
+        if s_match:
+            # 3 scores per hypothesis -> rotation-bin logits; starts preferring the best match
+            # a 16-channel projection keeps the (K,V,C,H,m³) hypothesis samples small
+            self.match_proj = nn.Conv2d(channels, MATCH_CHANNELS, 1, bias=False)
+            self.match = nn.Conv1d(3, 1, 3, padding=1)
+            with torch.no_grad():
+                self.match.weight.zero_()
+                self.match.weight[0, :, 1] = torch.tensor([0.5, 1.0, 0.5])
+                self.match.bias.zero_()
         # 1x1x1 reduction first: at 64³ a 3x3x3 conv on 3C channels would dominate the cost.
         width = 32 if self.n <= 16 else 16
-        layers = [nn.Sequential(nn.Conv3d(3 * channels, width, 1, bias=False),
+        cin = 3 * channels + (2 if self.similarity else 0)
+        layers = [nn.Sequential(nn.Conv3d(cin, width, 1, bias=False),
                                 group_norm(width), nn.ReLU(inplace=True))]
         n = self.n
         while n > 4:
@@ -54,16 +73,54 @@ class RefinerStage(nn.Module):
         v = F.grid_sample(maps, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         return v.reshape(maps.shape[0], maps.shape[1], n, n, n)
 
-    def forward(self, query_map, support_maps, query_grid, support_grid):
-        """query_map (K,C,H,W), support_maps (K,V,C,H,W), grids (K,n³,2) and (K,V,n³,2)
-        -> residual (K,6), logits (K,6,bins), confidence logit (K,)."""
+    def match_logits(self, query_map, support_maps, match_query_grid, match_support_grid):
+        """Rotation-bin logits (K,3,bins) from how well the supports, moved by each bin's
+        rotation, agree with the query on the match cube.
+
+        Scores per hypothesis: the cosine of the query feature with the support mean, the
+        same weighted towards cells where the supports agree (the surface), and the mean
+        cosine with each support; each is standardised over a component's bins, so only
+        which bin matches best counts, not how textured the object is."""
+        k, v = support_maps.shape[:2]
+        h, m = match_support_grid.shape[2:4]
+        # scores differ by ~1e-2 between bins: kept in float32 under bf16 autocast
+        query_map = self.match_proj(query_map).float()
+        support_maps = self.match_proj(support_maps.flatten(0, 1)).float().reshape(
+            k, v, MATCH_CHANNELS, *support_maps.shape[-2:])
+        q = F.grid_sample(query_map, match_query_grid[:, :, None], mode="bilinear",
+                          padding_mode="zeros", align_corners=False)[..., 0]  # (K,C,m)
+        sg = match_support_grid.reshape(k * v, h * m, 1, 2)
+        sv = F.grid_sample(support_maps.flatten(0, 1), sg, mode="bilinear", padding_mode="zeros",
+                           align_corners=False)[..., 0].reshape(k, v, -1, h, m)
+        qn = F.normalize(q, dim=1, eps=1e-6)[:, :, None]  # (K,C,1,m)
+        mean = sv.mean(1)  # (K,C,H,m)
+        cos_mean = (qn * F.normalize(mean, dim=1, eps=1e-6)).sum(1)  # (K,H,m)
+        var = (sv - mean[:, None]).pow(2).mean(1).sum(1)  # (K,H,m)
+        w = torch.exp(-var / (var.mean(-1, keepdim=True) + 1e-6))
+        cos_each = (qn[:, None] * F.normalize(sv, dim=2, eps=1e-6)).sum(2).mean(1)
+        scores = torch.stack([cos_mean.mean(-1), (cos_mean * w).sum(-1) / (w.sum(-1) + 1e-6),
+                              cos_each.mean(-1)], 1).reshape(k, 3, 3, self.bins)  # (K,score,c,b)
+        centred = scores - scores.mean(-1, keepdim=True)
+        z = centred / (centred.pow(2).mean(-1, keepdim=True).sqrt() + 1e-3)
+        z = z.permute(0, 2, 1, 3).reshape(k * 3, 3, self.bins)
+        return self.match(z).reshape(k, 3, self.bins)
+
+    def forward(self, query_map, support_maps, query_grid, support_grid,
+                match_query_grid=None, match_support_grid=None):
+        """query_map (K,C,H,W), support_maps (K,V,C,H,W), grids (K,n³,2) and (K,V,n³,2), and
+        with matching (K,m³,2), (K,V,H,m³,2) -> residual (K,6), logits (K,6,bins), conf (K,)."""
         k, v = support_maps.shape[:2]
         qv = self.sample(query_map, query_grid)
         sv = self.sample(support_maps.flatten(0, 1), support_grid.flatten(0, 1))
         sv = sv.reshape(k, v, *sv.shape[1:])
         mean = sv.mean(1)
         var = (sv - mean[:, None]).pow(2).mean(1)
-        x = self.cnn(torch.cat([qv, mean, var], 1))
+        parts = [qv, mean, var]
+        if self.similarity:
+            qn = F.normalize(qv, dim=1, eps=1e-6)
+            parts.append((qn * F.normalize(mean, dim=1, eps=1e-6)).sum(1, keepdim=True))
+            parts.append((qn[:, None] * F.normalize(sv, dim=2, eps=1e-6)).sum(2).mean(1)[:, None])
+        x = self.cnn(torch.cat(parts, 1))
         x = x.flatten(1)  # the CNN ends at 4³
         h = self.mlp(x)
         conf = self.conf(h)[:, 0]
@@ -71,6 +128,10 @@ class RefinerStage(nn.Module):
             residual = torch.tanh(self.pose(h)) * self.ranges
             return residual, residual[..., None], conf
         logits = self.pose(h).reshape(k, 6, self.bins)
+        if self.matching:
+            rot = logits[:, :3] + self.match_logits(query_map, support_maps, match_query_grid,
+                                                    match_support_grid)
+            logits = torch.cat([rot, logits[:, 3:]], 1)
         residual = (logits.softmax(-1) * self.centres).sum(-1)
         return residual, logits, conf
 

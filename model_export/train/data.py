@@ -41,9 +41,9 @@ class ModuleStream:
     """Deterministic stream of training arrays for one module (one per DataLoader worker)."""
 
     def __init__(self, module: str, seed: int, split: str = "train",
-                 selector_views: int = SELECTOR_VIEWS):
+                 selector_views: int = SELECTOR_VIEWS, synth: dict | None = None):
         self.module = module
-        self.cfg = SynthConfig(split=split)
+        self.cfg = SynthConfig(split=split, **(synth or {}))
         self.gen = make_generator(module, seed, self.cfg)
         self.selector_views = selector_views
         self._rot_cache: OrderedDict = OrderedDict()
@@ -102,9 +102,27 @@ def collate(items: list[dict]) -> dict:
     return {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 
+def parse_synth(spec: str | None) -> dict:
+    """"mesh_prob=0.6,plain_prob=0.1" -> SynthConfig overrides (numbers only), checked by name."""
+    from dataclasses import fields
+
+    if not spec:
+        return {}
+    names = {f.name for f in fields(SynthConfig)}
+    out = {}
+    for part in spec.split(","):
+        key, _, value = part.partition("=")
+        if key not in names or not value:
+            raise ValueError(f"synthetic-data override {part!r}: expected NAME=NUMBER with NAME "
+                             f"a SynthConfig field")
+        out[key] = float(value)
+    return out
+
+
 def torch_loader(module: str, seed: int, batch: int, workers: int, start: int = 0,
-                 split: str = "train"):
-    """Endless DataLoader of collated NumPy batches; index blocks follow object groups."""
+                 split: str = "train", synth: dict | None = None):
+    """Endless DataLoader of collated NumPy batches; index blocks follow object groups.
+    `synth` overrides SynthConfig fields for this stream (e.g. fewer plain objects)."""
     import torch
     from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
@@ -112,7 +130,7 @@ def torch_loader(module: str, seed: int, batch: int, workers: int, start: int = 
         def __iter__(self):
             info = get_worker_info()
             wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
-            stream = ModuleStream(module, seed, split)
+            stream = ModuleStream(module, seed, split, synth=synth)
             for i in worker_indices(start, None, wid, nw, stream.cfg.group_size):
                 yield stream.sample(i)
 

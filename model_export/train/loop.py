@@ -23,7 +23,7 @@ import torch
 
 from ..nets import Cas6D
 from ..nets.config import PROFILES
-from .data import torch_loader
+from .data import parse_synth, torch_loader
 from .objectives import OBJECTIVES
 
 
@@ -44,6 +44,16 @@ def parse(argv=None) -> argparse.Namespace:
                          "perturbed inside that stage's range (validation always chains)")
     ap.add_argument("--refiner-loss", default="disentangled", choices=["disentangled", "joint"],
                     help="point distance per pose component, or of the full predicted pose")
+    ap.add_argument("--refiner-rot-weight", type=float, default=1.0,
+                    help="weight of the rotation term of the per-component point loss")
+    ap.add_argument("--refiner-ce", type=float, default=None,
+                    help="weight of the refiner's bin cross-entropy (default: the profile's)")
+    ap.add_argument("--synth-refiner", default="",
+                    help="SynthConfig overrides for the refiner's training stream, e.g. "
+                         "'mesh_prob=0.6,plain_prob=0.15' (validation keeps the defaults)")
+    ap.add_argument("--freeze", default="",
+                    help="sub-networks kept fixed, e.g. 'features,detector,selector' to train "
+                         "the refiner alone without moving the shared FPN")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--ckpt-every", type=int, default=100)
@@ -69,12 +79,22 @@ def save_state(path: Path, model, opt, step: int, args) -> None:
 
 def warm_start(model: Cas6D, path: str) -> str:
     """Copy every tensor of a checkpoint whose name and shape still match (e.g. BatchNorm
-    affine weights into GroupNorm); the rest keep their initialisation."""
+    affine weights into GroupNorm); the rest keep their initialisation.  A conv weight that
+    only gained input channels (a new volume channel) gets the old weights in its first
+    channels and zeros in the new ones, so the warm-started network starts as it was."""
     state = torch.load(path, map_location="cpu", weights_only=False)["state"]
     own = model.state_dict()
     ok = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    model.load_state_dict(ok, strict=False)
-    return f"{len(ok)} tensors copied, {len(state) - len(ok)} skipped"
+    grown = {}
+    for k, v in state.items():
+        w = own.get(k)
+        if (k not in ok and w is not None and w.dim() == v.dim() >= 2 and w.shape[0] == v.shape[0]
+                and w.shape[2:] == v.shape[2:] and w.shape[1] > v.shape[1]):
+            grown[k] = torch.zeros_like(w)
+            grown[k][:, : v.shape[1]] = v
+    model.load_state_dict({**ok, **grown}, strict=False)
+    skipped = len(state) - len(ok) - len(grown)
+    return f"{len(ok)} tensors copied, {len(grown)} widened, {skipped} skipped"
 
 
 def validate(model: Cas6D, modules, args, batches: int) -> dict:
@@ -127,6 +147,9 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     modules = [m for m in args.modules.split(",") if m]
     model = Cas6D(PROFILES[args.profile])
+    for name in filter(None, args.freeze.split(",")):
+        for p in getattr(model, name).parameters():
+            p.requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     step = 0
@@ -143,8 +166,9 @@ def main(argv=None) -> None:
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(
             s / max(args.steps, 1), 1.0))), last_epoch=step - 1)
     sizes = _batch_sizes(args.batch)
+    synth = {"refiner": parse_synth(args.synth_refiner)}
     loaders = {m: iter(torch_loader(m, args.seed, sizes[m], args.workers,
-                                    start=step * sizes[m])) for m in modules}
+                                    start=step * sizes[m], synth=synth.get(m))) for m in modules}
     log_path = out / "log.csv"
     fields = ["step", "time_s", "lr"] + [f"{m}_{k}" for m in modules for k in _metric_keys(m)] + \
         [f"val_{m}_{k}" for m in modules for k in _metric_keys(m)]
@@ -158,7 +182,8 @@ def main(argv=None) -> None:
     autocast = torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else nullcontext()
     acc: dict[str, list] = {}
     train_kw = {"refiner": {"fresh": args.refiner_fresh,
-                            "disentangle": args.refiner_loss == "disentangled"}}
+                            "disentangle": args.refiner_loss == "disentangled",
+                            "rot_weight": args.refiner_rot_weight, "ce_weight": args.refiner_ce}}
     while step < args.steps and (time.time() - t0) / 60 < args.time_limit:
         opt.zero_grad(set_to_none=True)
         for m in modules:
@@ -193,7 +218,8 @@ def main(argv=None) -> None:
             model.save(out / "model.pt", provenance={
                 "data": "synthetic renders (model_export.synth, train split)",
                 "steps": step, "profile": args.profile, "modules": modules,
-                "warm_start": args.init,
+                "warm_start": args.init, "freeze": args.freeze,
+                "synth_refiner": args.synth_refiner,
                 "train_minutes": round((time.time() - t0) / 60, 1)})
             plot_curves(log_path, out / "curves.png")
     log_f.close()

@@ -17,11 +17,14 @@ ranges are for even while stage 1 still leaves larger errors.
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.cascade.pipeline import stage_inputs
+from service.cascade.config import refiner_matching
+from service.cascade.pipeline import stack_grids, stage_inputs
 from service.geometry import CROP_SIZE
 from service.geometry.cascade import cube_points, pose_update, stage_camera
 
@@ -113,24 +116,30 @@ def perturb_in_range(pose_gt: np.ndarray, K_crop: np.ndarray, ranges: np.ndarray
 COMPONENTS = ((0, 3), (3, 5), (5, 6))  # rotation, image-plane offset, log2 scale
 
 
-def disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts):
+def disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts,
+                            weights=(1.0, 1.0, 1.0)):
     """Point distance per pose component: each group of predicted components is applied with
     the true values of the others.  A depth error of a few tenths of a radius otherwise
     dominates every point's distance, and the norm then hands the rotation and offset
     outputs almost no gradient (seen: after 1,800 joint steps the refiner turned poses by
     ~1° on synthetic data while correcting scale)."""
     losses = []
-    for lo, hi in COMPONENTS:
+    for (lo, hi), w in zip(COMPONENTS, weights, strict=True):
         mixed = torch.cat([target[:, :lo], residual[:, lo:hi], target[:, hi:]], 1)
-        losses.append(point_loss(apply_residual(pose_stage, mixed, K_stage), true_stage, pts))
+        losses.append(w * point_loss(apply_residual(pose_stage, mixed, K_stage), true_stage, pts))
     return torch.stack(losses).sum()
 
 
 def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None,
                  fresh: float = FRESH_FRACTION, rng: np.random.Generator | None = None,
-                 disentangle: bool = True, record: list | None = None):
-    """`record`, when given, receives (stage, predicted residual, true residual) per stage."""
+                 disentangle: bool = True, record: list | None = None,
+                 rot_weight: float = 1.0, ce_weight: float | None = None):
+    """`record`, when given, receives (stage, predicted residual, true residual) per stage.
+    `rot_weight` scales the rotation term of the per-component loss; `ce_weight` replaces the
+    config's weight of the bin cross-entropy (which, unlike the point distance, does not
+    shrink with the object's lever arm, so it pushes the rotation bins as hard as the scale)."""
     cfg = model.cfg.refiner
+    ce_weight = cfg.ce_weight if ce_weight is None else ce_weight
     rng = rng if rng is not None else np.random.default_rng(int(torch.randint(2**31, ())))
     bsz, v = b["supports"].shape[:2]
     q = _chw(b["query"])
@@ -140,6 +149,7 @@ def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None,
     s_maps = [m[bsz:].reshape(bsz, v, *m.shape[1:]) for m in maps]
     pts = points if points is not None else torch.from_numpy(cube_points(4)).float()
     poses = [p for p in b["pose_init"]]
+    match = refiner_matching(asdict(cfg))
     total, stats = 0.0, {}
     for s, stage in enumerate(model.refiner.stages):
         if s > 0 and fresh > 0:
@@ -147,24 +157,25 @@ def refiner_loss(model: Cas6D, b: dict, points: torch.Tensor | None = None,
             poses = [perturb_in_range(b["pose_gt"][i], b["query_K"][i], ranges, rng)
                      if rng.random() < fresh else poses[i] for i in range(bsz)]
         inputs = [stage_inputs(poses[i], b["query_K"][i], b["support_K"][i],
-                               b["support_poses"][i], stage.n, CROP_SIZE) for i in range(bsz)]
-        qg = torch.from_numpy(np.stack([x.query_grid for x in inputs]))
-        sg = torch.from_numpy(np.stack([x.support_grid for x in inputs]))
-        residual, logits, conf = stage(q_maps[s], s_maps[s], qg, sg)
+                               b["support_poses"][i], stage.n, CROP_SIZE, match[s])
+                  for i in range(bsz)]
+        grids = [torch.from_numpy(g) for g in stack_grids(inputs)]
+        residual, logits, conf = stage(q_maps[s], s_maps[s], *grids)
         pose_stage = torch.from_numpy(np.stack([x.pose_stage for x in inputs])).float()
         K_stage = torch.from_numpy(np.stack([x.camera.K for x in inputs])).float()
         target = torch.from_numpy(np.stack([x.target(b["pose_gt"][i])
                                             for i, x in enumerate(inputs)])).float()
         true_stage = apply_residual(pose_stage.double(), target.double(), K_stage.double()).float()
         pred = apply_residual(pose_stage, residual, K_stage)
-        l_pts = (disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts)
+        l_pts = (disentangled_point_loss(pose_stage, residual, target, K_stage, true_stage, pts,
+                                         (rot_weight, 1.0, 1.0))
                  if disentangle else point_loss(pred, true_stage, pts))
         loss = cfg.stage_weights[s] * l_pts
         if cfg.head == "bins":
             clipped = torch.maximum(torch.minimum(target, stage.ranges), -stage.ranges)
             ce = F.cross_entropy(logits.reshape(-1, stage.bins),
                                  bin_targets(clipped, stage.centres).reshape(-1))
-            loss = loss + cfg.ce_weight * ce
+            loss = loss + ce_weight * ce
         with torch.no_grad():
             dist = _point_dist(pred, true_stage, pts)
             before = _point_dist(pose_stage, true_stage, pts)

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+from ..geometry.cascade import rotation_hypotheses
+
 
 @dataclass(frozen=True)
 class CascadeConfig:
@@ -26,3 +30,17 @@ class CascadeConfig:
     def __post_init__(self) -> None:
         if self.rank not in ("confidence", "initial"):
             raise ValueError(f"option rank must be 'confidence' or 'initial', got {self.rank!r}")
+
+
+def refiner_matching(refiner: dict) -> tuple[tuple[int, np.ndarray] | None, ...]:
+    """Per refiner stage, (match cube edge, rotation hypotheses (3·bins, 3)) or None: read
+    from the model config (checkpoint or manifest), so both back ends build the same grids."""
+    sizes = tuple(refiner.get("match_sizes", ()))
+    out = []
+    for s in range(len(refiner["volume_sizes"])):
+        if s >= len(sizes) or not sizes[s]:
+            out.append(None)
+            continue
+        r = refiner["range_rot"] * refiner["anneal"] ** s
+        out.append((int(sizes[s]), rotation_hypotheses(r, int(refiner["bins"][s]))))
+    return tuple(out)

@@ -36,6 +36,13 @@ class ModelManifest:
         return tuple(self.data["config"]["refiner"]["volume_sizes"])
 
     @property
+    def refiner_match(self):
+        """Per stage (match cube edge, rotation hypotheses) or None (`config.refiner_matching`)."""
+        from .config import refiner_matching
+
+        return refiner_matching(self.data["config"]["refiner"])
+
+    @property
     def rotations_deg(self) -> tuple[float, ...]:
         return tuple(self.data["config"]["selector"]["rotations_deg"])
 

@@ -41,6 +41,7 @@ class OnnxRunners:
                  arena: bool = False):
         self.manifest = manifest
         self.refiner_sizes = manifest.refiner_sizes
+        self.refiner_match = manifest.refiner_match
         cache = Path(cache_dir) if cache_dir else None
         names = ["features", "detector", "selector", *manifest.refiner_stage_names()]
         self.sessions = {}
@@ -71,6 +72,6 @@ class OnnxRunners:
     def select(self, query_f8, support_f8, view_dirs):
         return self._run("selector", query_f8, support_f8, view_dirs)
 
-    def refine(self, stage, query_map, support_maps, query_grid, support_grid):
+    def refine(self, stage, query_map, support_maps, query_grid, support_grid, *match_grids):
         return self._run(f"refiner_stage{stage + 1}", query_map, support_maps, query_grid,
-                         support_grid)
+                         support_grid, *match_grids)

@@ -23,6 +23,7 @@ from ..geometry import (
     ray_crop,
 )
 from ..geometry.cascade import (
+    hypothesis_points,
     pose_residual,
     pose_update,
     sampling_grid,
@@ -42,6 +43,8 @@ class StageInputs:
     pose_stage: np.ndarray  # current pose in the stage camera
     query_grid: np.ndarray  # (n³, 2)
     support_grid: np.ndarray  # (V, n³, 2)
+    match_query_grid: np.ndarray | None = None  # (m³, 2): the match cube in the query crop
+    match_support_grid: np.ndarray | None = None  # (V, H, m³, 2): under each rotation hypothesis
 
     def apply(self, residual: np.ndarray) -> np.ndarray:
         """The pose (query crop camera) after this stage's predicted residual."""
@@ -54,18 +57,36 @@ class StageInputs:
 
 
 def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_poses, n: int,
-                 size: int) -> StageInputs:
+                 size: int, match: tuple[int, np.ndarray] | None = None) -> StageInputs:
     """Grids of the stage cube (n³ cells about the current pose) in the query crop and supports.
 
     `pose_crop` is the current normalised pose in the query crop camera;
-    `support_poses` are normalised poses in each support crop camera.
+    `support_poses` are normalised poses in each support crop camera.  `match` = (m, rotation
+    hypotheses) adds the grids of an m³ cube under each hypothesis, which the stage compares
+    with the query to score its rotation bins.
     """
     cam = stage_camera(K_crop, pose_crop, size)
     pose_stage = cam.pose_to_crop(pose_crop)
     pts = volume_points(pose_stage, n)
-    return StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
-                       np.stack([sampling_grid(pts, k, p, size)
-                                 for k, p in zip(support_K, support_poses, strict=True)]))
+    pairs = list(zip(support_K, support_poses, strict=True))
+    out = StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
+                      np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]))
+    if match is not None:
+        m, omegas = match
+        out.match_query_grid = sampling_grid(volume_points(pose_stage, m), K_crop, pose_crop, size)
+        hyp = hypothesis_points(pose_stage, m, omegas).reshape(-1, 3)
+        out.match_support_grid = np.stack([sampling_grid(hyp, k, p, size).reshape(
+            len(omegas), m**3, 2) for k, p in pairs])
+    return out
+
+
+def stack_grids(inputs: list[StageInputs]) -> tuple[np.ndarray, ...]:
+    """The refiner stage's grid inputs for a batch of candidates (matching grids if built)."""
+    grids = [np.stack([x.query_grid for x in inputs]), np.stack([x.support_grid for x in inputs])]
+    if inputs[0].match_query_grid is not None:
+        grids += [np.stack([x.match_query_grid for x in inputs]),
+                  np.stack([x.match_support_grid for x in inputs])]
+    return tuple(grids)
 
 
 @dataclass
@@ -190,13 +211,12 @@ class CascadePipeline:
         k = len(cands)
         for s in range(stages):
             n = self.runners.refiner_sizes[s]
-            inputs = [stage_inputs(poses[i], q_warps[i].K, s_Ks[i], s_poses[i], n, size)
+            match = self.runners.refiner_match[s]
+            inputs = [stage_inputs(poses[i], q_warps[i].K, s_Ks[i], s_poses[i], n, size, match)
                       for i in range(k)]
-            q_grid = np.stack([x.query_grid for x in inputs])
-            s_grid = np.stack([x.support_grid for x in inputs])
             sm = s_maps[s]
             sm = sm.reshape(k, n_sup, *sm.shape[1:])
-            residual, _, conf = self.runners.refine(s, q_maps[s], sm, q_grid, s_grid)
+            residual, _, conf = self.runners.refine(s, q_maps[s], sm, *stack_grids(inputs))
             for i, x in enumerate(inputs):
                 poses[i] = x.apply(residual[i])
                 cands[i].pose = q_warps[i].pose_from_crop(poses[i])

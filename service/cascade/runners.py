@@ -14,6 +14,7 @@ import numpy as np
 
 class StageRunners(Protocol):
     refiner_sizes: tuple[int, ...]  # volume edge per stage
+    refiner_match: tuple  # per stage (match cube edge, rotation hypotheses (H,3)) or None
 
     def features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps."""
@@ -27,6 +28,7 @@ class StageRunners(Protocol):
         """(1,C,16,16), (1,N,R,C,16,16), (1,N,3) -> logits (1,N,R), residual angles (1,N,R)."""
 
     def refine(self, stage: int, query_map: np.ndarray, support_maps: np.ndarray,
-               query_grid: np.ndarray, support_grid: np.ndarray
+               query_grid: np.ndarray, support_grid: np.ndarray, *match_grids: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(K,C,H,W), (K,V,C,H,W), (K,n³,2), (K,V,n³,2) -> residual (K,6), logits, conf (K,)."""
+        """(K,C,H,W), (K,V,C,H,W), (K,n³,2), (K,V,n³,2) [, (K,m³,2), (K,V,H,m³,2) for a stage
+        with rotation matching] -> residual (K,6), logits, conf (K,)."""

@@ -64,6 +64,30 @@ def volume_points(pose_stage: np.ndarray, n: int) -> np.ndarray:
     return (cam - t) @ R  # R^T (x_cam - t), row-wise
 
 
+def rotation_hypotheses(range_rot: float, bins: int) -> np.ndarray:
+    """(3·bins, 3) axis-angle residuals: each rotation component alone at each bin centre
+    (component-major), the candidates a stage's rotation bins choose between."""
+    centres = np.linspace(-range_rot, range_rot, bins)
+    out = np.zeros((3, bins, 3))
+    for c in range(3):
+        out[c, :, c] = centres
+    return out.reshape(-1, 3)
+
+
+def hypothesis_points(pose_stage: np.ndarray, n: int, omegas: np.ndarray) -> np.ndarray:
+    """(H, n³, 3) object-frame points of the stage cube under each rotation hypothesis.
+
+    Hypothesis h turns the current pose by `omegas[h]` in the stage camera (as `pose_update`
+    applies a rotation residual); the cube stays camera-aligned, so its query-crop grid is
+    the same for every hypothesis and only the support grids move.
+    """
+    pose_stage = np.asarray(pose_stage, float)
+    R, t = pose_stage[:, :3], pose_stage[:, 3]
+    cam = cube_points(n) + np.array([0.0, 0.0, np.linalg.norm(t)]) - t
+    Rs = np.stack([axis_angle_to_matrix(w) @ R for w in np.asarray(omegas, float)])
+    return np.einsum("pj,hjk->hpk", cam, Rs)  # R_h^T (x_cam - t), row-wise
+
+
 def sampling_grid(points: np.ndarray, K: np.ndarray, pose: np.ndarray, size: int) -> np.ndarray:
     """grid_sample coordinates (align_corners=False) of object points in a `size`² view.
 

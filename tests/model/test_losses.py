@@ -94,3 +94,8 @@ def test_disentangled_point_loss_isolates_each_component():
         split = disentangled_point_loss(pose, wrong, target, K, truth, pts)
         assert float(full) > 1e-3
         assert float(split) == pytest.approx(float(full), rel=1e-9)
+        # a component weight scales only that component's term
+        weights = [2.0 if (lo, hi) == (0, 3) else 1.0 for lo, hi in ((0, 3), (3, 5), (5, 6))]
+        weighted = disentangled_point_loss(pose, wrong, target, K, truth, pts, tuple(weights))
+        expect = 2.0 * float(full) if (lo, hi) == (0, 3) else float(full)
+        assert float(weighted) == pytest.approx(expect, rel=1e-9)

@@ -31,6 +31,7 @@ class Recording:
     def __init__(self, inner):
         self.inner, self.calls = inner, []
         self.refiner_sizes = inner.refiner_sizes
+        self.refiner_match = inner.refiner_match
 
     def __getattr__(self, name):
         fn = getattr(self.inner, name)

@@ -1,0 +1,81 @@
+"""Training options: synthetic-data overrides, frozen sub-networks, widened warm starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+
+def test_synthetic_overrides_are_checked_by_name():
+    from model_export.train.data import ModuleStream, parse_synth
+
+    assert parse_synth("") == {}
+    over = parse_synth("mesh_prob=0.6,plain_prob=0.15")
+    assert over == {"mesh_prob": 0.6, "plain_prob": 0.15}
+    assert ModuleStream("refiner", 0, synth=over).cfg.mesh_prob == 0.6
+    for bad in ("mesh_probability=0.6", "mesh_prob", "plain_prob="):
+        with pytest.raises(ValueError, match="SynthConfig field"):
+            parse_synth(bad)
+
+
+def test_frozen_subnetworks_do_not_move(tmp_path):
+    """`--freeze features,detector,selector` trains the refiner alone: the shared FPN and the
+    other heads, which the detector and selector were trained with, stay bit-identical."""
+    from model_export.nets import Cas6D
+    from model_export.nets.config import PROFILES
+    from model_export.train.loop import main
+
+    out = tmp_path / "run"
+    main(["--out", str(out), "--modules", "refiner", "--batch", "refiner=2", "--steps", "3",
+          "--log-every", "1", "--val-every", "100", "--val-batches", "1", "--lr", "1e-2",
+          "--freeze", "features,detector,selector", "--threads", "1",
+          "--refiner-rot-weight", "3", "--refiner-ce", "0.5", "--synth-refiner", "mesh_prob=0.6"])
+    torch.manual_seed(0)  # the loop seeds before building the model: the same initial weights
+    init = Cas6D(PROFILES["cpu"]).state_dict()
+    trained, ckpt = Cas6D.load(out / "model.pt")
+    assert ckpt["provenance"]["freeze"] == "features,detector,selector"
+    moved = {k for k, v in trained.state_dict().items()
+             if v.is_floating_point() and not torch.equal(v, init[k])}
+    assert moved and all(k.startswith("refiner.") for k in moved), sorted(moved)[:5]
+
+
+def test_warm_start_into_a_widened_refiner_keeps_its_outputs(tmp_path):
+    """A checkpoint without the similarity channels warm-starts the new refiner: the first
+    conv gains zero weights for the new channels, so the stage predicts exactly as before;
+    the old config (no `similarity` key) still loads as the network it was saved from."""
+    from dataclasses import replace
+
+    from model_export.nets import Cas6D
+    from model_export.nets.config import PROFILES
+    from model_export.train.loop import warm_start
+
+    torch.manual_seed(1)
+    cpu = PROFILES["cpu"]
+    old_cfg = replace(cpu, refiner=replace(cpu.refiner, similarity=False, match_sizes=()))
+    old = Cas6D(old_cfg, pretrained=False)
+    path = tmp_path / "old.pt"
+    old.save(path)
+    ckpt = torch.load(path, weights_only=False)
+    for key in ("similarity", "match_sizes"):  # as written before the options existed
+        del ckpt["config"]["refiner"][key]
+    torch.save(ckpt, path)
+    loaded = Cas6D.load(path)[0].cfg.refiner
+    assert loaded.similarity is False and loaded.match_sizes == ()
+
+    new = Cas6D(replace(cpu, refiner=replace(cpu.refiner, match_sizes=())), pretrained=False)
+    assert new.cfg.refiner.similarity
+    assert ", 3 widened, 0 skipped" in warm_start(new, str(path))  # one first conv per stage
+    old.eval(), new.eval()
+    rng = np.random.default_rng(0)
+    stage_old, stage_new = old.refiner.stages[0], new.refiner.stages[0]
+    n, c = stage_old.n, 64
+    q = torch.tensor(rng.normal(size=(2, c, 16, 16)), dtype=torch.float32)
+    s = torch.tensor(rng.normal(size=(2, 3, c, 16, 16)), dtype=torch.float32)
+    qg = torch.tensor(rng.uniform(-1, 1, (2, n**3, 2)), dtype=torch.float32)
+    sg = torch.tensor(rng.uniform(-1, 1, (2, 3, n**3, 2)), dtype=torch.float32)
+    with torch.no_grad():
+        a, b = stage_old(q, s, qg, sg), stage_new(q, s, qg, sg)
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x, y)
