@@ -5,6 +5,8 @@
 Refiner: per stage and pose component (rotation, image-plane offset, log2 scale), the mean
 size of the predicted residual against the true one and their correlation, on chained
 validation batches; a stage that predicts ~0 for a component has not learned it.
+Rotation response: the true pose turned about each camera axis, and each stage asked to
+undo it (right sign %, mean correction / turn).
 Detector: on LM-O queries, how often the heat-map peak is within one stride-8 cell of the
 true centre, and the predicted object size at the true cell over the true size.
 """
@@ -58,6 +60,52 @@ def refiner_report(model: Cas6D, batches: int, seed: int = 999,
     return rows
 
 
+def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches: int = 1,
+                      seed: int = 999, synth: dict | None = None) -> dict:
+    """Turn the true pose by ±`turn` rad about each stage-camera axis and ask one stage to
+    undo it: the share of answers with the right sign and the mean correction over the
+    turn.  A stage that ignores the supports answers every turn alike (sign 0.5, gain 0)."""
+    from dataclasses import asdict
+
+    from service.cascade.config import refiner_matching
+    from service.cascade.pipeline import stack_grids, stage_inputs
+    from service.geometry.cascade import pose_update, stage_camera
+
+    from .train.objectives import _chw
+
+    st = model.refiner.stages[stage]
+    match = refiner_matching(asdict(model.cfg.refiner))[stage]
+    it = iter(torch_loader("refiner", seed, 8, 0, split="val", synth=synth))
+    pred, true = [], []
+    for _ in range(batches):
+        b = next(it)
+        n = len(b["query"])
+        supports = b["supports"].reshape(-1, *b["supports"].shape[2:])
+        with torch.no_grad():
+            maps = model.features(torch.cat([_chw(b["query"]), _chw(supports)]))[stage]
+        q_map, s_map = maps[:n], maps[n:].reshape(n, -1, *maps.shape[1:])
+        for axis in range(3):
+            for angle in (-turn, turn):
+                r = np.zeros(6)
+                r[axis] = angle
+                inputs = []
+                for i in range(n):
+                    cam = stage_camera(b["query_K"][i], b["pose_gt"][i], CROP_SIZE)
+                    start = cam.pose_from_crop(pose_update(cam.pose_to_crop(b["pose_gt"][i]), r,
+                                                           cam.K))
+                    inputs.append(stage_inputs(start, b["query_K"][i], b["support_K"][i],
+                                               b["support_poses"][i], st.n, CROP_SIZE, match))
+                with torch.no_grad():
+                    res = st(q_map, s_map, *[torch.from_numpy(g) for g in stack_grids(inputs)])[0]
+                pred.append(res[:, axis].float().numpy())
+                true.append([x.target(b["pose_gt"][i])[axis] for i, x in enumerate(inputs)])
+    pred, true = np.concatenate(pred), np.concatenate(true)
+    return {"stage": stage + 1, "turn": turn, "n": len(pred),
+            "sign_agreement": float(np.mean(np.sign(pred) == np.sign(true))),
+            "gain": float(np.mean(pred * np.sign(true)) / turn),
+            "max_target_error": float(np.abs(np.abs(true) - turn).max())}
+
+
 def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
                     sides=(320,)) -> list[dict]:
     runners, cfg = TorchRunners(model), CascadeConfig()
@@ -105,12 +153,19 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     model, _ = Cas6D.load(args.checkpoint)
     model.eval()
-    ref = refiner_report(model, args.val_batches, synth=parse_synth(args.synth))
+    synth = parse_synth(args.synth)
+    ref = refiner_report(model, args.val_batches, synth=synth)
     print("| stage | component | mean abs predicted | mean abs true | correlation |")
     print("|---|---|---|---|---|")
     for r in ref:
         print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
               f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
+    resp = [rotation_response(model, s, synth=synth) for s in range(model.cfg.refiner.stages)]
+    print("\n| stage | turn (rad) | samples | right sign % | mean correction / turn |")
+    print("|---|---|---|---|---|")
+    for r in resp:
+        print(f"| {r['stage']} | {r['turn']} | {r['n']} | {100 * r['sign_agreement']:.0f} | "
+              f"{r['gain']:.2f} |")
     det = [] if args.skip_detector else detector_report(
         model, args.lmo, [int(o) for o in args.objects.split(",")], args.shots, args.limit,
         tuple(int(s) for s in args.sides.split(",")))
@@ -121,7 +176,8 @@ def main(argv=None) -> None:
               f"{r['median_size_ratio_at_true_cell']:.2f} |")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"checkpoint": args.checkpoint, "refiner": ref, "detector": det}, f,
+            json.dump({"checkpoint": args.checkpoint, "refiner": ref, "rotation_response": resp,
+                       "detector": det}, f,
                       indent=1)
 
 
