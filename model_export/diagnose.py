@@ -15,12 +15,19 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 
 import numpy as np
 import torch
 
 from service.cascade import CascadeConfig, prepare_support
-from service.cascade.pipeline import CascadePipeline, resize_for_detection
+from service.cascade.config import refiner_matching
+from service.cascade.pipeline import (
+    CascadePipeline,
+    resize_for_detection,
+    stack_grids,
+    stage_inputs,
+)
 from service.cascade.prepare import to_chw
 from service.datasets.bop import prepare_task
 from service.geometry import CROP_FILL, CROP_SIZE
@@ -28,7 +35,7 @@ from service.geometry import CROP_FILL, CROP_SIZE
 from .nets import Cas6D
 from .runners_torch import TorchRunners
 from .train.data import parse_synth, torch_loader
-from .train.objectives import COMPONENTS, STRIDE, refiner_loss
+from .train.objectives import COMPONENTS, STRIDE, _chw, moved_pose, refiner_loss
 
 NAMES = ("rotation", "offset", "scale")
 
@@ -65,14 +72,6 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
     """Turn the true pose by ±`turn` rad about each stage-camera axis and ask one stage to
     undo it: the share of answers with the right sign and the mean correction over the
     turn.  A stage that ignores the supports answers every turn alike (sign 0.5, gain 0)."""
-    from dataclasses import asdict
-
-    from service.cascade.config import refiner_matching
-    from service.cascade.pipeline import stack_grids, stage_inputs
-    from service.geometry.cascade import pose_update, stage_camera
-
-    from .train.objectives import _chw
-
     st = model.refiner.stages[stage]
     match = refiner_matching(asdict(model.cfg.refiner))[stage]
     it = iter(torch_loader("refiner", seed, 8, 0, split="val", synth=synth))
@@ -88,13 +87,9 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             for angle in (-turn, turn):
                 r = np.zeros(6)
                 r[axis] = angle
-                inputs = []
-                for i in range(n):
-                    cam = stage_camera(b["query_K"][i], b["pose_gt"][i], CROP_SIZE)
-                    start = cam.pose_from_crop(pose_update(cam.pose_to_crop(b["pose_gt"][i]), r,
-                                                           cam.K))
-                    inputs.append(stage_inputs(start, b["query_K"][i], b["support_K"][i],
-                                               b["support_poses"][i], st.n, CROP_SIZE, match))
+                inputs = [stage_inputs(moved_pose(b["pose_gt"][i], b["query_K"][i], r),
+                                       b["query_K"][i], b["support_K"][i], b["support_poses"][i],
+                                       st.n, CROP_SIZE, match) for i in range(n)]
                 with torch.no_grad():
                     res = st(q_map, s_map, *[torch.from_numpy(g) for g in stack_grids(inputs)])[0]
                 pred.append(res[:, axis].float().numpy())

@@ -15,12 +15,10 @@ import argparse
 import json
 import subprocess
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
-from service.cascade.config import refiner_matching
 from service.cascade.manifest import FORMAT, FORMAT_VERSION, sha256
 from service.geometry import CROP_SIZE
 
@@ -53,16 +51,13 @@ def stage_specs(model: Cas6D) -> dict:
     }
     size = CROP_SIZE
     v = cfg.refiner.num_supports
-    match = refiner_matching(asdict(cfg.refiner))
     for s, stage in enumerate(model.refiner.stages):
-        c, hw, n = (c8, c4, c2)[s], size // (8, 4, 2)[s], stage.n
+        c, hw = (c8, c4, c2)[s], size // (8, 4, 2)[s]
         k = _dim("k", 1, 64)
         args = [torch.randn(3, c, hw, hw), torch.randn(3, v, c, hw, hw),
-                torch.rand(3, n**3, 2) * 2 - 1, torch.rand(3, v, n**3, 2) * 2 - 1]
+                *stage.example_grids(3, v)]
         names = ["query_map", "support_maps", "query_grid", "support_grid"]
         if stage.matching:
-            m, hyps = match[s]
-            args += [torch.rand(3, m**3, 2) * 2 - 1, torch.rand(3, v, len(hyps), m**3, 2) * 2 - 1]
             names += ["match_query_grid", "match_support_grid"]
         specs[f"refiner_stage{s + 1}"] = (stage, tuple(args), names,
                                           ["residual", "logits", "confidence"],

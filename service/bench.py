@@ -127,18 +127,14 @@ def refiner_flops(checkpoint: str, k: int, support_features: bool = False) -> fl
     """FLOPs of the refiner phase for K candidates: the candidates' crop features (and the
     supports' too unless they come from the per-object cache, `align="nearest"`) plus every
     stage."""
-    from dataclasses import asdict
-
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from model_export.nets import Cas6D
-    from service.cascade.config import refiner_matching
 
     model, _ = Cas6D.load(checkpoint)
     model.eval()
     cfg = model.cfg.refiner
-    match = refiner_matching(asdict(cfg))
     v = cfg.num_supports
     with torch.inference_mode(), FlopCounterMode(display=False) as fc:
         maps = model.features(torch.rand(k * (1 + v if support_features else 1), 3, 128,
@@ -146,12 +142,7 @@ def refiner_flops(checkpoint: str, k: int, support_features: bool = False) -> fl
         for s, stage in enumerate(model.refiner.stages):
             q = maps[s][:k]
             sup = torch.rand(k, v, *q.shape[1:])
-            n = stage.n
-            grids = [torch.rand(k, n**3, 2), torch.rand(k, v, n**3, 2)]
-            if match[s] is not None:  # rotation matching: its grids, as the pipeline builds
-                m, hyps = match[s]
-                grids += [torch.rand(k, m**3, 2), torch.rand(k, v, len(hyps), m**3, 2)]
-            stage(q, sup, *(g * 2 - 1 for g in grids))
+            stage(q, sup, *stage.example_grids(k, v))
     return float(fc.get_total_flops())
 
 

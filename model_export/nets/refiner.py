@@ -24,6 +24,21 @@ from .config import RefinerConfig
 MATCH_CHANNELS = 16
 
 
+def _mean_var(sv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and variance over the support axis (1) of sampled support features."""
+    mean = sv.mean(1)
+    return mean, (sv - mean[:, None]).pow(2).mean(1)
+
+
+def _cosines(q: torch.Tensor, sv: torch.Tensor, mean: torch.Tensor):
+    """Query features q (K,C,...) against the support mean (K,C,...) and against each support
+    sv (K,V,C,...), averaged over supports: two (K,...) cosine maps."""
+    qn = F.normalize(q, dim=1, eps=1e-6)
+    with_mean = (qn * F.normalize(mean, dim=1, eps=1e-6)).sum(1)
+    with_each = (qn[:, None] * F.normalize(sv, dim=2, eps=1e-6)).sum(2).mean(1)
+    return with_mean, with_each
+
+
 def _conv3d(cin: int, cout: int, stride: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
                          group_norm(cout), nn.ReLU(inplace=True))
@@ -36,9 +51,9 @@ class RefinerStage(nn.Module):
         self.bins = cfg.bins[stage]
         self.regression = cfg.head == "regression"
         self.similarity = cfg.similarity
-        self.matching = s_match = (not self.regression and stage < len(cfg.match_sizes)
-                                   and cfg.match_sizes[stage] > 0)
-        if s_match:
+        self.match_size = cfg.match_sizes[stage] if stage < len(cfg.match_sizes) else 0
+        self.matching = not self.regression and self.match_size > 0
+        if self.matching:
             # 3 scores per hypothesis -> rotation-bin logits; starts preferring the best match
             # a 16-channel projection keeps the (K,V,C,H,m³) hypothesis samples small
             self.match_proj = nn.Conv2d(channels, MATCH_CHANNELS, 1, bias=False)
@@ -73,6 +88,15 @@ class RefinerStage(nn.Module):
         v = F.grid_sample(maps, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         return v.reshape(maps.shape[0], maps.shape[1], n, n, n)
 
+    def example_grids(self, k: int, v: int) -> tuple[torch.Tensor, ...]:
+        """Random grid inputs in [-1, 1] of the shapes `forward` takes for k candidates and
+        v supports (tracing for export, FLOP counting)."""
+        shapes = [(k, self.n**3, 2), (k, v, self.n**3, 2)]
+        if self.matching:
+            m = self.match_size**3
+            shapes += [(k, m, 2), (k, v, 3 * self.bins, m, 2)]
+        return tuple(torch.rand(*s) * 2 - 1 for s in shapes)
+
     def match_logits(self, query_map, support_maps, match_query_grid, match_support_grid):
         """Rotation-bin logits (K,3,bins) from how well the supports, moved by each bin's
         rotation, agree with the query on the match cube.
@@ -92,12 +116,10 @@ class RefinerStage(nn.Module):
         sg = match_support_grid.reshape(k * v, h * m, 1, 2)
         sv = F.grid_sample(support_maps.flatten(0, 1), sg, mode="bilinear", padding_mode="zeros",
                            align_corners=False)[..., 0].reshape(k, v, -1, h, m)
-        qn = F.normalize(q, dim=1, eps=1e-6)[:, :, None]  # (K,C,1,m)
-        mean = sv.mean(1)  # (K,C,H,m)
-        cos_mean = (qn * F.normalize(mean, dim=1, eps=1e-6)).sum(1)  # (K,H,m)
-        var = (sv - mean[:, None]).pow(2).mean(1).sum(1)  # (K,H,m)
+        mean, var = _mean_var(sv)  # (K,C,H,m)
+        cos_mean, cos_each = _cosines(q[:, :, None], sv, mean)  # (K,H,m)
+        var = var.sum(1)
         w = torch.exp(-var / (var.mean(-1, keepdim=True) + 1e-6))
-        cos_each = (qn[:, None] * F.normalize(sv, dim=2, eps=1e-6)).sum(2).mean(1)
         scores = torch.stack([cos_mean.mean(-1), (cos_mean * w).sum(-1) / (w.sum(-1) + 1e-6),
                               cos_each.mean(-1)], 1).reshape(k, 3, 3, self.bins)  # (K,score,c,b)
         centred = scores - scores.mean(-1, keepdim=True)
@@ -113,13 +135,10 @@ class RefinerStage(nn.Module):
         qv = self.sample(query_map, query_grid)
         sv = self.sample(support_maps.flatten(0, 1), support_grid.flatten(0, 1))
         sv = sv.reshape(k, v, *sv.shape[1:])
-        mean = sv.mean(1)
-        var = (sv - mean[:, None]).pow(2).mean(1)
+        mean, var = _mean_var(sv)
         parts = [qv, mean, var]
         if self.similarity:
-            qn = F.normalize(qv, dim=1, eps=1e-6)
-            parts.append((qn * F.normalize(mean, dim=1, eps=1e-6)).sum(1, keepdim=True))
-            parts.append((qn[:, None] * F.normalize(sv, dim=2, eps=1e-6)).sum(2).mean(1)[:, None])
+            parts += [c[:, None] for c in _cosines(qv, sv, mean)]
         x = self.cnn(torch.cat(parts, 1))
         x = x.flatten(1)  # the CNN ends at 4³
         h = self.mlp(x)

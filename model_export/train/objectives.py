@@ -104,13 +104,18 @@ def selector_loss(model: Cas6D, b: dict):
                   "res_err_deg": float(np.degrees(l_res.item()))}
 
 
+def moved_pose(pose: np.ndarray, K_crop: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """A pose (query crop camera) moved by a residual in its own stage camera, exactly as the
+    refiner applies its output."""
+    cam = stage_camera(K_crop, pose, CROP_SIZE)
+    return cam.pose_from_crop(pose_update(cam.pose_to_crop(pose), residual, cam.K))
+
+
 def perturb_in_range(pose_gt: np.ndarray, K_crop: np.ndarray, ranges: np.ndarray,
                      rng: np.random.Generator, extent: float = FRESH_EXTENT) -> np.ndarray:
-    """The true pose (query crop camera) moved by a residual drawn uniformly inside a stage's
-    ranges, applied in the stage camera exactly as the refiner applies its own output."""
-    cam = stage_camera(K_crop, pose_gt, CROP_SIZE)
+    """The true pose moved by a residual drawn uniformly inside a stage's ranges."""
     residual = rng.uniform(-1.0, 1.0, 6) * extent * np.asarray(ranges, float)
-    return cam.pose_from_crop(pose_update(cam.pose_to_crop(pose_gt), residual, cam.K))
+    return moved_pose(pose_gt, K_crop, residual)
 
 
 COMPONENTS = ((0, 3), (3, 5), (5, 6))  # rotation, image-plane offset, log2 scale

@@ -69,15 +69,16 @@ def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_p
     pose_stage = cam.pose_to_crop(pose_crop)
     pts = volume_points(pose_stage, n)
     pairs = list(zip(support_K, support_poses, strict=True))
-    out = StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
-                      np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]))
+    match_grids = ()
     if match is not None:
         m, omegas = match
-        out.match_query_grid = sampling_grid(volume_points(pose_stage, m), K_crop, pose_crop, size)
         hyp = hypothesis_points(pose_stage, m, omegas).reshape(-1, 3)
-        out.match_support_grid = np.stack([sampling_grid(hyp, k, p, size).reshape(
-            len(omegas), m**3, 2) for k, p in pairs])
-    return out
+        match_grids = (sampling_grid(volume_points(pose_stage, m), K_crop, pose_crop, size),
+                       np.stack([sampling_grid(hyp, k, p, size).reshape(len(omegas), m**3, 2)
+                                 for k, p in pairs]))
+    return StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
+                       np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]),
+                       *match_grids)
 
 
 def stack_grids(inputs: list[StageInputs]) -> tuple[np.ndarray, ...]:

@@ -83,9 +83,8 @@ def hypothesis_points(pose_stage: np.ndarray, n: int, omegas: np.ndarray) -> np.
     """
     pose_stage = np.asarray(pose_stage, float)
     R, t = pose_stage[:, :3], pose_stage[:, 3]
-    cam = cube_points(n) + np.array([0.0, 0.0, np.linalg.norm(t)]) - t
-    Rs = np.stack([axis_angle_to_matrix(w) @ R for w in np.asarray(omegas, float)])
-    return np.einsum("pj,hjk->hpk", cam, Rs)  # R_h^T (x_cam - t), row-wise
+    return np.stack([volume_points(make_pose(axis_angle_to_matrix(w) @ R, t), n)
+                     for w in np.asarray(omegas, float)])
 
 
 def sampling_grid(points: np.ndarray, K: np.ndarray, pose: np.ndarray, size: int) -> np.ndarray:
