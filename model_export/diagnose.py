@@ -4,7 +4,8 @@
 
 Refiner: per stage and pose component (rotation, image-plane offset, log2 scale), the mean
 size of the predicted residual against the true one and their correlation, on chained
-validation batches; a stage that predicts ~0 for a component has not learned it.
+validation batches; a stage that predicts ~0 for a component has not learned it; and the
+median point error of the chained stages.
 Rotation response: the true pose turned about each camera axis, and each stage asked to
 undo it (right sign %, mean correction / turn).
 Detector: on LM-O queries, how often the heat-map peak is within one stride-8 cell of the
@@ -47,8 +48,8 @@ def refiner_report(model: Cas6D, batches: int, seed: int = 999,
     record: list = []
     it = iter(torch_loader("refiner", seed, 8, 0, split="val", synth=synth))
     with torch.no_grad():
-        for _ in range(batches):
-            refiner_loss(model, next(it), fresh=0.0, record=record)
+        stats = [refiner_loss(model, next(it), fresh=0.0, record=record)[1]
+                 for _ in range(batches)]
     recs: dict[int, list] = {}
     targets: dict[int, list] = {}
     for s, pred, true in record:
@@ -64,7 +65,8 @@ def refiner_report(model: Cas6D, batches: int, seed: int = 999,
                          "mean_abs_pred": float(np.abs(p).mean() * scale),
                          "mean_abs_true": float(np.abs(t).mean() * scale),
                          "corr": float(np.corrcoef(p, t)[0, 1]) if p.std() > 0 else 0.0})
-    return rows
+    chained = {k: float(np.mean([st[k] for st in stats])) for k in stats[0] if k != "loss"}
+    return rows, chained
 
 
 def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches: int = 1,
@@ -149,12 +151,16 @@ def main(argv=None) -> None:
     model, _ = Cas6D.load(args.checkpoint)
     model.eval()
     synth = parse_synth(args.synth)
-    ref = refiner_report(model, args.val_batches, synth=synth)
+    ref, chained = refiner_report(model, args.val_batches, synth=synth)
     print("| stage | component | mean abs predicted | mean abs true | correlation |")
     print("|---|---|---|---|---|")
     for r in ref:
         print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
               f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
+    stages = model.cfg.refiner.stages
+    print("\nchained median point error (object radii, mean over batches): start "
+          f"{chained['s1_before']:.3f} -> " +
+          " / ".join(f"{chained[f's{i + 1}_after']:.3f}" for i in range(stages)))
     resp = [rotation_response(model, s, synth=synth) for s in range(model.cfg.refiner.stages)]
     print("\n| stage | turn (rad) | samples | right sign % | mean correction / turn |")
     print("|---|---|---|---|---|")
@@ -171,7 +177,8 @@ def main(argv=None) -> None:
               f"{r['median_size_ratio_at_true_cell']:.2f} |")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"checkpoint": args.checkpoint, "refiner": ref, "rotation_response": resp,
+            json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
+                       "rotation_response": resp,
                        "detector": det}, f,
                       indent=1)
 
