@@ -10,6 +10,9 @@ Rotation response: the true pose turned about each camera axis, and each stage a
 undo it (right sign %, mean correction / turn).
 Detector: on LM-O queries, how often the heat-map peak is within one stride-8 cell of the
 true centre, and the predicted object size at the true cell over the true size.
+Selector: on LM-O queries cropped at the true centre and size (so detection errors do not
+count), how often its first / first three views are the support view nearest to the true
+viewpoint, and the angle between the true viewpoint and the first view's.
 """
 
 from __future__ import annotations
@@ -25,13 +28,15 @@ from service.cascade import CascadeConfig, prepare_support
 from service.cascade.config import refiner_matching
 from service.cascade.pipeline import (
     CascadePipeline,
+    Detection,
     resize_for_detection,
     stack_grids,
     stage_inputs,
 )
 from service.cascade.prepare import to_chw
+from service.colour import colour_map
 from service.datasets.bop import prepare_task
-from service.geometry import CROP_FILL, CROP_SIZE
+from service.geometry import CROP_FILL, CROP_SIZE, apparent_scale, camera_centers, project_points
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners
@@ -116,7 +121,10 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             near, ratio = [], []
             for q in task.queries:
                 small, a = resize_for_detection(q.read_image(), side)
-                heat, log2s, _ = runners.detect(runners.features(to_chw(small[None]))[0], kernels)
+                colour = ((colour_map(prep.colour_lr, small)[None, None],)
+                          if runners.detector_colour else ())
+                heat, log2s, _ = runners.detect(runners.features(to_chw(small[None]))[0],
+                                                kernels, *colour)
                 h = heat[0]
                 c = ((q.bbox_obj[:2] + q.bbox_obj[2:]) / 2 + 0.5) * a - 0.5
                 i = min(int(c[1] // STRIDE), h.shape[0] - 1)
@@ -128,6 +136,32 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             rows.append({"object": obj, "side": side, "n": len(near),
                          "peak_within_1_cell": float(np.mean(near)),
                          "median_size_ratio_at_true_cell": float(np.median(ratio))})
+    return rows
+
+
+def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) -> list[dict]:
+    runners, cfg = TorchRunners(model), CascadeConfig()
+    pipe = CascadePipeline(runners, cfg)
+    rows = []
+    for obj in objects:
+        task = prepare_task(root, 2, obj, shots, limit=limit)
+        prep = prepare_support(task.support, runners, cfg)
+        frame = task.support.frame
+        top1, top3, err = [], [], []
+        for q in task.queries:
+            pose = frame.normalise_pose(q.pose)
+            det = Detection(project_points(q.K, pose, np.zeros((1, 3)))[0],
+                            apparent_scale(q.K, pose), 1.0)
+            views = [c.view for c in pipe.select(prep, q.read_image(), q.K, det, 3)]
+            g = camera_centers([pose])[0]
+            true = int(np.argmax(prep.view_dirs @ (g / np.linalg.norm(g))))
+            top1.append(views[0] == true)
+            top3.append(true in views)
+            cos = float(prep.view_dirs[views[0]] @ (g / np.linalg.norm(g)))
+            err.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        rows.append({"object": obj, "n": len(top1), "top1": float(np.mean(top1)),
+                     "top3": float(np.mean(top3)), "median_view_err_deg": float(np.median(err)),
+                     "chance_top1": 1.0 / len(prep.view_dirs)})
     return rows
 
 
@@ -144,6 +178,7 @@ def main(argv=None) -> None:
                     help="SynthConfig overrides of the refiner's validation objects, e.g. "
                          "'mesh_prob=1,recolor_prob=0' (textured asset meshes only)")
     ap.add_argument("--skip-detector", action="store_true")
+    ap.add_argument("--skip-selector", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -175,11 +210,18 @@ def main(argv=None) -> None:
     for r in det:
         print(f"| {r['object']} | {r['side']} | {r['n']} | {100 * r['peak_within_1_cell']:.0f} | "
               f"{r['median_size_ratio_at_true_cell']:.2f} |")
+    sel = [] if args.skip_selector else selector_report(
+        model, args.lmo, [int(o) for o in args.objects.split(",")], args.shots, args.limit)
+    print("\n| object | n | selector top-1 % | top-3 % | median view error (deg) |")
+    print("|---|---|---|---|---|")
+    for r in sel:
+        print(f"| {r['object']} | {r['n']} | {100 * r['top1']:.0f} | {100 * r['top3']:.0f} | "
+              f"{r['median_view_err_deg']:.1f} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
-                       "detector": det}, f,
+                       "detector": det, "selector": sel}, f,
                       indent=1)
 
 

@@ -31,6 +31,20 @@ def _dim(name: str, lo: int = 1, hi: int = 4096):
     return torch.export.Dim(name, min=lo, max=hi)
 
 
+def detector_spec(model: Cas6D) -> tuple:
+    c8 = model.cfg.feature.channels[0]
+    h, w = _dim("h", 4, 512), _dim("w", 4, 512)
+    args = [torch.randn(1, c8, 32, 40), torch.randn(16, c8, 16, 16)]
+    names = ["query_f8", "support_f8"]
+    dynamic = [{2: h, 3: w}, {0: _dim("n", 2, 128)}]
+    if model.cfg.detector.colour:
+        args.append(torch.rand(1, 1, 32, 40) * 2 - 1)
+        names.append("query_colour")
+        dynamic.append({2: h, 3: w})
+    return (model.detector, tuple(args), names, ["heat", "log2_scale", "offset"],
+            tuple(dynamic))
+
+
 def stage_specs(model: Cas6D) -> dict:
     """name -> (module, example inputs, input names, output names, dynamic shapes)."""
     cfg = model.cfg
@@ -41,9 +55,7 @@ def stage_specs(model: Cas6D) -> dict:
         "features": (model.features, (torch.rand(2, 3, 128, 128) * 255,), ["image"],
                      ["f8", "f4", "f2"],
                      ({0: b, 2: _dim("h32", 1, 128) * 32, 3: _dim("w32", 1, 128) * 32},)),
-        "detector": (model.detector, (torch.randn(1, c8, 32, 40), torch.randn(16, c8, 16, 16)),
-                     ["query_f8", "support_f8"], ["heat", "log2_scale", "offset"],
-                     ({2: _dim("h", 4, 512), 3: _dim("w", 4, 512)}, {0: _dim("n", 2, 128)})),
+        "detector": detector_spec(model),
         "selector": (model.selector, (torch.randn(1, c8, 16, 16), torch.randn(1, 16, r, c8, 16, 16),
                                       torch.randn(1, 16, 3)),
                      ["query_f8", "support_f8", "view_dirs"], ["logits", "residual"],

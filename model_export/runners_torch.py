@@ -25,14 +25,16 @@ class TorchRunners:
         self.model = model.eval()
         self.refiner_sizes = tuple(model.cfg.refiner.volume_sizes)
         self.refiner_match = refiner_matching(asdict(model.cfg.refiner))
+        self.detector_colour = bool(model.cfg.detector.colour)
 
     @torch.inference_mode()
     def features(self, images):
         return tuple(o.numpy() for o in self.model.features(_t(images)))
 
     @torch.inference_mode()
-    def detect(self, query_f8, support_f8):
-        return tuple(o.numpy() for o in self.model.detector(_t(query_f8), _t(support_f8)))
+    def detect(self, query_f8, support_f8, *colour):
+        return tuple(o.numpy() for o in self.model.detector(_t(query_f8), _t(support_f8),
+                                                            *map(_t, colour)))
 
     @torch.inference_mode()
     def select(self, query_f8, support_f8, view_dirs):

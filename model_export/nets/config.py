@@ -28,6 +28,12 @@ class DetectorConfig:
     hidden: int = 64
     max_side: int = 320  # query long side after resizing (multiple of 32)
     num_supports: int = 16  # first N of the FPS order used as kernels
+    # a residual conv block of the detector's own on the f8 features before matching;
+    # checkpoints written before it existed load with False
+    adapter: bool = True
+    # one more head input: the query's colour map under the support colour model
+    # (`service.colour`, averaged per stride-8 cell); older checkpoints load with False
+    colour: bool = True
 
 
 @dataclass(frozen=True)
@@ -88,7 +94,8 @@ class ModelConfig:
         return ModelConfig(
             name=d["name"],
             feature=FeatureConfig(**tup(d["feature"])),
-            detector=DetectorConfig(**tup(d["detector"])),
+            detector=DetectorConfig(**{"adapter": False, "colour": False,
+                                       **tup(d["detector"])}),
             selector=SelectorConfig(**tup(d["selector"])),
             refiner=RefinerConfig(**{"similarity": False, "match_sizes": (),
                                      **tup(d["refiner"])}),

@@ -83,6 +83,9 @@ class SynthConfig:
     max_occlusion: float = 0.4
     detector_views: int = 16
     detector_inplane_deg: float = 22.5
+    # share of detector queries photographed in the support capture's surroundings (one of
+    # its background photos, another crop), as when supports and queries share a scene
+    detector_session_bg: float = 0.0
     selector_views: int = 32
     selector_rot_deg: float = 90.0
     selector_scale_log2: float = 0.3
@@ -384,7 +387,10 @@ class DetectorGenerator(_Generator):
         nd = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
         lay = build_layout(rng, K, (S, S), grp.target, pose, grp.others, n_distractors=nd,
                            occluder_prob=cfg.occluder_prob, max_occlusion=cfg.max_occlusion)
-        bg = self.lib.photos.background(rng, (S, S))
+        session = grp.support.session_photos
+        photo = (int(rng.choice(session)) if session and rng.random() < cfg.detector_session_bg
+                 else None)
+        bg = self.lib.photos.background(rng, (S, S), photo=photo)
         scene = render_layout(rng, K, (S, S), lay, self._query_lights(rng), bg,
                               effects=cfg.effects, style=CameraStyle.random(rng))
         mesh = grp.target.mesh

@@ -71,6 +71,7 @@ class SupportData:
     crop_K: np.ndarray  # (N,3,3)
     crop_poses: np.ndarray  # (N,3,4) object -> crop camera
     visib: np.ndarray  # (N,) visible fraction of the object in each photo
+    session_photos: tuple = ()  # PhotoBank indices of the capture's surroundings
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -149,7 +150,8 @@ def make_support(rng: np.random.Generator, obj: SynthObject, n_views: int, photo
         cposes.append(w.pose_to_crop(pose))
     return SupportData(obj.id, np.asarray(up, float), images, masks, np.stack(Ks),
                        np.stack(poses), np.stack(crops), np.stack(cmasks), np.stack(cKs),
-                       np.stack(cposes), np.asarray(visib))
+                       np.stack(cposes), np.asarray(visib),
+                       tuple(int(i) for i in session_photos))
 
 
 __all__ = ["CROP_FILL", "SupportConfig", "SupportData", "inplane_angle", "make_support",

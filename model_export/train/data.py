@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.cascade.prepare import rotated_crops, support_crops
+from service.colour import colour_map, colour_model
 from service.geometry import CROP_SIZE
 
 from ..synth import SynthConfig, make_generator
@@ -47,6 +48,7 @@ class ModuleStream:
         self.gen = make_generator(module, seed, self.cfg)
         self.selector_views = selector_views
         self._rot_cache: OrderedDict = OrderedDict()
+        self._colour_cache: OrderedDict = OrderedDict()
 
     def sample(self, index: int) -> dict:
         s = self.gen(index)
@@ -54,13 +56,26 @@ class ModuleStream:
 
     def _detector(self, s, index: int) -> dict:
         a = DETECT_FACTOR
+        image = _resize(s.image, a)
         return {
-            "image": _resize(s.image, a),
+            "image": image,
+            "colour": colour_map(self._colour_table(index), image)[None],
             "center": ((s.center + 0.5) * a - 0.5).astype(np.float32),
             "log2_scale": np.float32(np.log2(s.scale * a)),
             "supports": s.support.images,
             "group": np.int64(index // self.cfg.group_size),
         }
+
+    def _colour_table(self, index: int) -> np.ndarray:
+        """The group's colour model from all its support photos, as the runtime builds it."""
+        g = index // self.cfg.group_size
+        if g not in self._colour_cache:
+            sup = self.gen.group(g).support
+            self._colour_cache[g] = colour_model(sup.images, sup.K, sup.poses,
+                                                   neutral=True)
+            while len(self._colour_cache) > 2:
+                self._colour_cache.popitem(last=False)
+        return self._colour_cache[g]
 
     def _rotated_support(self, index: int):
         """Wide crops of the group's support photos, turned by the selector rotations."""
@@ -103,7 +118,8 @@ def collate(items: list[dict]) -> dict:
 
 
 def parse_synth(spec: str | None) -> dict:
-    """"mesh_prob=0.6,plain_prob=0.1" -> SynthConfig overrides (numbers only), checked by name."""
+    """"mesh_prob=0.6,distractors=4:7" -> SynthConfig overrides, checked by name: a number,
+    or a range `LO:HI` for a tuple field (integers stay integers)."""
     from dataclasses import fields
 
     if not spec:
@@ -113,9 +129,13 @@ def parse_synth(spec: str | None) -> dict:
     for part in spec.split(","):
         key, _, value = part.partition("=")
         if key not in names or not value:
-            raise ValueError(f"synthetic-data override {part!r}: expected NAME=NUMBER with NAME "
-                             f"a SynthConfig field")
-        out[key] = float(value)
+            raise ValueError(f"synthetic-data override {part!r}: expected NAME=NUMBER or "
+                             f"NAME=LO:HI with NAME a SynthConfig field")
+        nums = [float(v) for v in value.split(":")]
+        if len(nums) > 1:
+            out[key] = tuple(int(v) if v.is_integer() else v for v in nums)
+        else:
+            out[key] = nums[0]
     return out
 
 

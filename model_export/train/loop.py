@@ -51,6 +51,9 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--synth-refiner", default="",
                     help="SynthConfig overrides for the refiner's training stream, e.g. "
                          "'mesh_prob=0.6,plain_prob=0.15' (validation keeps the defaults)")
+    ap.add_argument("--synth-detector", default="",
+                    help="SynthConfig overrides for the detector's training stream, e.g. "
+                         "'distractors=4:7' (busier scenes; validation keeps the defaults)")
     ap.add_argument("--freeze", default="",
                     help="sub-networks kept fixed, e.g. 'features,detector,selector' to train "
                          "the refiner alone without moving the shared FPN")
@@ -166,7 +169,8 @@ def main(argv=None) -> None:
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(
             s / max(args.steps, 1), 1.0))), last_epoch=step - 1)
     sizes = _batch_sizes(args.batch)
-    synth = {"refiner": parse_synth(args.synth_refiner)}
+    synth = {"refiner": parse_synth(args.synth_refiner),
+             "detector": parse_synth(args.synth_detector)}
     loaders = {m: iter(torch_loader(m, args.seed, sizes[m], args.workers,
                                     start=step * sizes[m], synth=synth.get(m))) for m in modules}
     log_path = out / "log.csv"
@@ -219,7 +223,7 @@ def main(argv=None) -> None:
                 "data": "synthetic renders (model_export.synth, train split)",
                 "steps": step, "profile": args.profile, "modules": modules,
                 "warm_start": args.init, "freeze": args.freeze,
-                "synth_refiner": args.synth_refiner,
+                "synth_refiner": args.synth_refiner, "synth_detector": args.synth_detector,
                 "train_minutes": round((time.time() - t0) / 60, 1)})
             plot_curves(log_path, out / "curves.png")
     log_f.close()

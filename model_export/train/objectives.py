@@ -17,6 +17,8 @@ ranges are for even while stage 1 still leaves larger errors.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import asdict
 
 import numpy as np
@@ -42,21 +44,43 @@ def _chw(images: np.ndarray) -> torch.Tensor:
 
 
 def _group_features(model: Cas6D, b: dict, crops_per_sample: tuple[int, ...]) -> torch.Tensor:
-    """f8 of each sample's support crops, computed once per object group in the batch."""
+    """f8 of each sample's support crops, computed once per object group in the batch.
+    With the feature network frozen, the f8 of a group's crops cannot change, so they are
+    also kept for the next batches of the same group (a selector group is 80 crops)."""
     groups, first, inverse = np.unique(b["group"], return_index=True, return_inverse=True)
-    sup = b["supports"][first]
-    f8 = model.features(_chw(sup.reshape(-1, *sup.shape[-3:])))[0]
-    f8 = f8.reshape(len(groups), *crops_per_sample, *f8.shape[1:])
+    frozen = not any(p.requires_grad for p in model.features.parameters())
+    per_group = [_support_f8(model, b["supports"][i], frozen) for i in first]
+    f8 = torch.stack(per_group).reshape(len(groups), *crops_per_sample, *per_group[0].shape[-3:])
     return f8[torch.from_numpy(inverse.reshape(-1))]
+
+
+_CACHED_GROUPS = 4
+
+
+def _support_f8(model: Cas6D, sup: np.ndarray, frozen: bool) -> torch.Tensor:
+    """f8 of one group's support crops (any leading shape) as (n, C, h, w)."""
+    flat = sup.reshape(-1, *sup.shape[-3:])
+    if not frozen:
+        return model.features(_chw(flat))[0]
+    cache = model.__dict__.setdefault("_frozen_support_f8", OrderedDict())
+    key = (flat.shape, hashlib.blake2b(np.ascontiguousarray(flat).data, digest_size=16).digest(),
+           torch.is_autocast_enabled("cpu"))
+    if key not in cache:
+        with torch.no_grad():
+            cache[key] = model.features(_chw(flat))[0]
+        while len(cache) > _CACHED_GROUPS:
+            cache.popitem(last=False)
+    return cache[key]
 
 
 def detector_loss(model: Cas6D, b: dict):
     img = _chw(b["image"])
     q8 = model.features(img)[0]
     s8 = _group_features(model, b, (b["supports"].shape[1],))
+    colour = torch.from_numpy(b["colour"]).float()
     losses, hits = [], []
     for i in range(len(img)):
-        heat, log2s, off = model.detector(q8[i : i + 1], s8[i])
+        heat, log2s, off = model.detector(q8[i : i + 1], s8[i], colour[i : i + 1])
         h, w = heat.shape[-2:]
         c = torch.from_numpy(b["center"][i])
         cell = torch.clamp(((c + 0.5) / STRIDE).floor().long(), min=0)

@@ -57,6 +57,7 @@ class OnnxRunners:
             self.sessions[n] = ort.InferenceSession(str(src), opts,
                                                     providers=["CPUExecutionProvider"])
         self._inputs = {n: [i.name for i in s.get_inputs()] for n, s in self.sessions.items()}
+        self.detector_colour = "query_colour" in self._inputs["detector"]
 
     def _run(self, name: str, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
         feeds = {k: np.ascontiguousarray(a, dtype=np.float32)
@@ -66,8 +67,8 @@ class OnnxRunners:
     def features(self, images):
         return self._run("features", images)
 
-    def detect(self, query_f8, support_f8):
-        return self._run("detector", query_f8, support_f8)
+    def detect(self, query_f8, support_f8, *colour):
+        return self._run("detector", query_f8, support_f8, *colour)
 
     def select(self, query_f8, support_f8, view_dirs):
         return self._run("selector", query_f8, support_f8, view_dirs)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..colour import colour_map
 from ..geometry import (
     CROP_FILL,
     CropWarp,
@@ -152,7 +153,9 @@ class CascadePipeline:
         for side in self.cfg.detect_max_sides:
             small, a = resize_for_detection(image, side)
             f8 = self.runners.features(to_chw(small[None]))[0]
-            det = decode_detection(*self.runners.detect(f8, kernels), a)
+            colour = ((colour_map(prep.colour_lr, small)[None, None],)
+                      if self.runners.detector_colour else ())
+            det = decode_detection(*self.runners.detect(f8, kernels, *colour), a)
             if best is None or det.score > best.score:
                 best = det
         return best

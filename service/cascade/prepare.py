@@ -18,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..colour import colour_model
 from ..geometry import CROP_FILL, ObjectFrame, camera_center, object_crop, sub_crop
 from ..geometry.sampling import farthest_point_sampling
 from ..support import SupportSet
 from .config import CascadeConfig
 from .runners import StageRunners
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: colour_lr
 
 
 @dataclass
@@ -42,6 +43,7 @@ class PreparedSupport:
     rotations: np.ndarray  # (R,) radians
     rot_f4: np.ndarray  # (N, R, C4, 32, 32) float16, stride-4 maps of the rotated crops
     rot_f2: np.ndarray  # (N, R, C2, 64, 64) float16, stride-2 maps
+    colour_lr: np.ndarray  # (16³,) float32 colour model of the object (`service.colour`)
 
     def rot_maps(self, level: int) -> np.ndarray:
         """Pyramid level 0/1/2 (stride 8/4/2) of every (view, rotation)."""
@@ -135,6 +137,8 @@ def prepare_support(support: SupportSet, runners: StageRunners,
         wide_K=crops.wide_K, crop_K=crops.crop_K, crop_pose=crops.crop_pose,
         view_dirs=crops.view_dirs, rot_f8=f8.reshape(n, r, *f8.shape[1:]), rotations=rotations,
         rot_f4=f4.reshape(n, r, *f4.shape[1:]), rot_f2=f2.reshape(n, r, *f2.shape[1:]),
+        colour_lr=colour_model([v.image for v in support.views], [v.K for v in support.views],
+                               support.normalised_poses(), neutral=True),
     )
 
 

@@ -15,13 +15,15 @@ import numpy as np
 class StageRunners(Protocol):
     refiner_sizes: tuple[int, ...]  # volume edge per stage
     refiner_match: tuple  # per stage (match cube edge, rotation hypotheses (H,3)) or None
+    detector_colour: bool  # the detector takes the query's colour map as a third input
 
     def features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps."""
 
-    def detect(self, query_f8: np.ndarray, support_f8: np.ndarray
+    def detect(self, query_f8: np.ndarray, support_f8: np.ndarray, *colour: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(1,C,h,w), (N,C,16,16) -> heat logits (1,h,w), log2 scale (1,h,w), offset (1,2,h,w)."""
+        """(1,C,h,w), (N,C,16,16) [, colour map (1,1,h,w) when `detector_colour`] -> heat
+        logits (1,h,w), log2 scale (1,h,w), offset (1,2,h,w)."""
 
     def select(self, query_f8: np.ndarray, support_f8: np.ndarray, view_dirs: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:

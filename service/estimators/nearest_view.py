@@ -36,6 +36,7 @@ import time
 import cv2
 import numpy as np
 
+from ..colour import backproject, colour_model
 from ..geometry import (
     CROP_FILL,
     CROP_SIZE,
@@ -54,7 +55,6 @@ _BINS = 9  # unsigned orientation bins
 _WORK = 64  # crops are described at 64² -> 8 x 8 cells
 _NCELLS = _WORK // _CELL
 _TMPL_CELLS = 6  # detection templates: the central 6 x 6 cells
-_COLOR_BINS = 16
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -102,11 +102,6 @@ def _disk_cells(radius_frac: float) -> np.ndarray:
     c = (np.arange(_NCELLS) + 0.5) / _NCELLS * 2.0 - 1.0
     yy, xx = np.meshgrid(c, c, indexing="ij")
     return (xx ** 2 + yy ** 2 <= radius_frac ** 2).astype(np.float32)
-
-
-def _quantise(image: np.ndarray) -> np.ndarray:
-    q = image.astype(np.int32) * _COLOR_BINS // 256
-    return (q[..., 0] * _COLOR_BINS + q[..., 1]) * _COLOR_BINS + q[..., 2]
 
 
 def extent_corners(support: SupportSet) -> np.ndarray:
@@ -171,7 +166,8 @@ class NearestViewEstimator(Estimator):
             distances.append(float(np.linalg.norm(pose_n[:, 3])))
         self.distances = np.asarray(distances)
 
-        self.color_lr = self._color_model(support, poses_n)
+        self.color_lr = colour_model([v.image for v in support.views],
+                                     [v.K for v in support.views], poses_n)
 
         # Selection descriptors of every support crop at every in-plane angle (re-warped
         # from the source image, so rotated crops have no artificial corners inside it).
@@ -210,30 +206,12 @@ class NearestViewEstimator(Estimator):
         d = d / (np.linalg.norm(d) + 1e-6)
         if self.desc_color > 0:
             n = _WORK // 4
-            lr = cv2.resize(self.color_lr[_quantise(small)], (n, n), interpolation=cv2.INTER_AREA)
+            lr = cv2.resize(backproject(self.color_lr, small), (n, n), interpolation=cv2.INTER_AREA)
             vm = cv2.resize(valid, (n, n), interpolation=cv2.INTER_AREA) > 250
             c = ((lr - lr[vm].mean()) * vm).ravel() if vm.any() else np.zeros(n * n, np.float32)
             c = c / (np.linalg.norm(c) + 1e-6)
             d = np.concatenate([d, np.sqrt(self.desc_color) * c])
         return d / (np.linalg.norm(d) + 1e-9)
-
-    def _color_model(self, support: SupportSet, poses_n) -> np.ndarray:
-        """Log-likelihood ratio (object disk vs. elsewhere) per quantised RGB colour, /3."""
-        n = _COLOR_BINS ** 3
-        fg, bg = np.ones(n), np.ones(n)
-        for view, pose_n in zip(support.views, poses_n, strict=True):
-            img = view.image[::2, ::2]
-            K = np.asarray(view.K, float)
-            uv = project_points(K, pose_n, np.zeros((1, 3)))[0] / 2.0
-            d = float(np.linalg.norm(pose_n[:, 3]))
-            r = float(np.sqrt(K[0, 0] * K[1, 1])) / max(d, 1.0 + 1e-6) / 2.0  # sphere radius
-            yy, xx = np.indices(img.shape[:2])
-            dist = np.hypot(xx - uv[0], yy - uv[1])
-            q = _quantise(img)
-            fg += np.bincount(q[dist < 0.5 * r], minlength=n)
-            bg += np.bincount(q[dist > 1.1 * r], minlength=n)
-        lr = np.log(fg / fg.sum()) - np.log(bg / bg.sum())
-        return (np.clip(lr, -3.0, 3.0) / 3.0).astype(np.float32)
 
     # -- detection ----------------------------------------------------------------------------
 
@@ -254,7 +232,7 @@ class NearestViewEstimator(Estimator):
     def _detect(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray):
         """Top candidates [(score, centre_px, scale)] over all scales, spatially NMS'ed."""
         T = _TMPL_CELLS
-        lr_img = self.color_lr[_quantise(image)]
+        lr_img = backproject(self.color_lr, image)
         found = []
         for s in self._scales(K, gray.shape):
             r = (_WORK / CROP_SIZE) / s  # rescale so a crop's 128 px become 64 px

@@ -32,6 +32,7 @@ class Recording:
         self.inner, self.calls = inner, []
         self.refiner_sizes = inner.refiner_sizes
         self.refiner_match = inner.refiner_match
+        self.detector_colour = inner.detector_colour
 
     def __getattr__(self, name):
         fn = getattr(self.inner, name)

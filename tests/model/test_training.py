@@ -15,6 +15,11 @@ def test_synthetic_overrides_are_checked_by_name():
     over = parse_synth("mesh_prob=0.6,plain_prob=0.15")
     assert over == {"mesh_prob": 0.6, "plain_prob": 0.15}
     assert ModuleStream("refiner", 0, synth=over).cfg.mesh_prob == 0.6
+    busy = parse_synth("distractors=4:7,max_occlusion=0.5")
+    assert busy == {"distractors": (4, 7), "max_occlusion": 0.5}
+    assert isinstance(busy["distractors"][0], int)
+    sample = ModuleStream("detector", 0, synth=busy).gen(0)
+    assert 4 <= sample.n_distractors <= 7 and len(sample.distractor_boxes) == 7
     for bad in ("mesh_probability=0.6", "mesh_prob", "plain_prob="):
         with pytest.raises(ValueError, match="SynthConfig field"):
             parse_synth(bad)
@@ -79,3 +84,88 @@ def test_warm_start_into_a_widened_refiner_keeps_its_outputs(tmp_path):
         a, b = stage_old(q, s, qg, sg), stage_new(q, s, qg, sg)
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y)
+
+
+def test_warm_start_into_a_detector_with_adapter_and_colour_keeps_its_outputs(tmp_path):
+    """The detector's adapter is a residual block whose last conv starts at zero, and the
+    colour map enters the head through zero weights: a warm start from a detector without
+    either predicts exactly as before, and an old config (no `adapter` / `colour` keys)
+    loads as the network it was saved from."""
+    from dataclasses import replace
+
+    from model_export.nets import Cas6D
+    from model_export.nets.config import PROFILES
+    from model_export.train.loop import warm_start
+
+    torch.manual_seed(2)
+    cpu = PROFILES["cpu"]
+    old = Cas6D(replace(cpu, detector=replace(cpu.detector, adapter=False, colour=False)),
+                pretrained=False)
+    path = tmp_path / "old.pt"
+    old.save(path)
+    ckpt = torch.load(path, weights_only=False)
+    for key in ("adapter", "colour"):  # as written before the options existed
+        del ckpt["config"]["detector"][key]
+    torch.save(ckpt, path)
+    loaded = Cas6D.load(path)[0]
+    assert loaded.detector.adapter is None and not loaded.cfg.detector.colour
+
+    new = Cas6D(cpu, pretrained=False)
+    assert new.detector.adapter is not None and new.cfg.detector.colour
+    assert ", 1 widened, 0 skipped" in warm_start(new, str(path))  # the head's first conv
+    rng = np.random.default_rng(0)
+    q = torch.tensor(rng.normal(size=(1, 64, 30, 40)), dtype=torch.float32)
+    s = torch.tensor(rng.normal(size=(16, 64, 16, 16)), dtype=torch.float32)
+    colour = torch.tensor(rng.uniform(-1, 1, (1, 1, 30, 40)), dtype=torch.float32)
+    with torch.no_grad():
+        a, b = old.eval().detector(q, s), new.eval().detector(q, s, colour)
+        for x, y in zip(a, b, strict=True):
+            torch.testing.assert_close(x, y)
+        # once trained, both new inputs change the outputs
+        new.detector.head[0].weight[:, -1].normal_(0, 0.1)
+        with_colour = new.detector(q, s, colour)[0]
+        assert not torch.allclose(with_colour, a[0])
+        assert not torch.allclose(new.detector(q, s, -colour)[0], with_colour)
+        new.detector.adapter[-1].weight.normal_(0, 0.1)
+        assert not torch.allclose(new.detector(q, s, colour)[0], with_colour)
+
+
+def test_frozen_support_features_are_cached_per_group():
+    """With the feature network frozen, a group's support f8 are computed once and reused by
+    later batches of that group; the cached values equal a fresh computation."""
+    from model_export.nets import Cas6D
+    from model_export.nets.config import PROFILES
+    from model_export.train.data import ModuleStream, collate
+    from model_export.train.objectives import _group_features
+
+    torch.manual_seed(3)
+    model = Cas6D(PROFILES["cpu"], pretrained=False)
+    stream = ModuleStream("detector", 0)
+    batch = collate([stream.sample(i) for i in (0, 1)])  # one group
+    fresh = _group_features(model, batch, (batch["supports"].shape[1],))
+    assert fresh.requires_grad and "_frozen_support_f8" not in model.__dict__
+    for p in model.features.parameters():
+        p.requires_grad_(False)
+    first = _group_features(model, batch, (batch["supports"].shape[1],))
+    again = _group_features(model, collate([stream.sample(i) for i in (2, 3)]),
+                            (batch["supports"].shape[1],))
+    assert len(model.__dict__["_frozen_support_f8"]) == 1
+    assert again is not None and torch.equal(first, again)
+    torch.testing.assert_close(first, fresh.detach())
+
+
+def test_detector_batches_carry_the_runtime_colour_map():
+    """Training feeds the detector the colour map the service computes: the object colour
+    model of the group's support photos (`service.colour`), averaged per stride-8 cell of
+    the resized query; the target's cell scores above the image's mean."""
+    from model_export.train.data import ModuleStream
+    from service.colour import colour_map, colour_model
+
+    stream = ModuleStream("detector", 0)
+    a = stream.sample(0)
+    sup = stream.gen.group(0).support
+    expected = colour_map(colour_model(sup.images, sup.K, sup.poses, neutral=True), a["image"])
+    assert a["colour"].shape == (1, *expected.shape) == (1, 32, 32)
+    np.testing.assert_array_equal(a["colour"][0], expected)
+    j, k = (a["center"] // 8).astype(int)
+    assert expected[k, j] > expected.mean()
