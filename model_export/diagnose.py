@@ -33,8 +33,6 @@ from service.cascade.pipeline import (
     stack_grids,
     stage_inputs,
 )
-from service.cascade.prepare import to_chw
-from service.colour import colour_map
 from service.datasets.bop import prepare_task
 from service.geometry import CROP_FILL, CROP_SIZE, apparent_scale, camera_centers, project_points
 
@@ -108,23 +106,24 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             "max_target_error": float(np.abs(np.abs(true) - turn).max())}
 
 
-def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
-                    sides=(320,)) -> list[dict]:
+def _lmo_objects(model: Cas6D, root: str, objects, shots: int, limit: int):
+    """(object id, task, prepared support, pipeline) per LM-O object, on torch runners."""
     runners, cfg = TorchRunners(model), CascadeConfig()
     pipe = CascadePipeline(runners, cfg)
-    rows = []
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit)
-        prep = prepare_support(task.support, runners, cfg)
-        kernels = pipe.detector_kernels(prep)
+        yield obj, task, prepare_support(task.support, runners, cfg), pipe
+
+
+def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
+                    sides=(320,)) -> list[dict]:
+    rows = []
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
         for side in sides:
             near, ratio = [], []
             for q in task.queries:
                 small, a = resize_for_detection(q.read_image(), side)
-                colour = ((colour_map(prep.colour_lr, small)[None, None],)
-                          if runners.detector_colour else ())
-                heat, log2s, _ = runners.detect(runners.features(to_chw(small[None]))[0],
-                                                kernels, *colour)
+                heat, log2s, _ = pipe.detector_maps(prep, small)
                 h = heat[0]
                 c = ((q.bbox_obj[:2] + q.bbox_obj[2:]) / 2 + 0.5) * a - 0.5
                 i = min(int(c[1] // STRIDE), h.shape[0] - 1)
@@ -140,12 +139,8 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
 
 
 def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) -> list[dict]:
-    runners, cfg = TorchRunners(model), CascadeConfig()
-    pipe = CascadePipeline(runners, cfg)
     rows = []
-    for obj in objects:
-        task = prepare_task(root, 2, obj, shots, limit=limit)
-        prep = prepare_support(task.support, runners, cfg)
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
         frame = task.support.frame
         top1, top3, err = [], [], []
         for q in task.queries:
@@ -154,10 +149,11 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) ->
                             apparent_scale(q.K, pose), 1.0)
             views = [c.view for c in pipe.select(prep, q.read_image(), q.K, det, 3)]
             g = camera_centers([pose])[0]
-            true = int(np.argmax(prep.view_dirs @ (g / np.linalg.norm(g))))
+            cosines = prep.view_dirs @ (g / np.linalg.norm(g))
+            true = int(np.argmax(cosines))
             top1.append(views[0] == true)
             top3.append(true in views)
-            cos = float(prep.view_dirs[views[0]] @ (g / np.linalg.norm(g)))
+            cos = float(cosines[views[0]])
             err.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
         rows.append({"object": obj, "n": len(top1), "top1": float(np.mean(top1)),
                      "top3": float(np.mean(top3)), "median_view_err_deg": float(np.median(err)),
@@ -202,8 +198,9 @@ def main(argv=None) -> None:
     for r in resp:
         print(f"| {r['stage']} | {r['turn']} | {r['n']} | {100 * r['sign_agreement']:.0f} | "
               f"{r['gain']:.2f} |")
+    objects = [int(o) for o in args.objects.split(",")]
     det = [] if args.skip_detector else detector_report(
-        model, args.lmo, [int(o) for o in args.objects.split(",")], args.shots, args.limit,
+        model, args.lmo, objects, args.shots, args.limit,
         tuple(int(s) for s in args.sides.split(",")))
     print("\n| object | detection side | n | peak within 1 cell % | size ratio at true cell |")
     print("|---|---|---|---|---|")
@@ -211,7 +208,7 @@ def main(argv=None) -> None:
         print(f"| {r['object']} | {r['side']} | {r['n']} | {100 * r['peak_within_1_cell']:.0f} | "
               f"{r['median_size_ratio_at_true_cell']:.2f} |")
     sel = [] if args.skip_selector else selector_report(
-        model, args.lmo, [int(o) for o in args.objects.split(",")], args.shots, args.limit)
+        model, args.lmo, objects, args.shots, args.limit)
     print("\n| object | n | selector top-1 % | top-3 % | median view error (deg) |")
     print("|---|---|---|---|---|")
     for r in sel:

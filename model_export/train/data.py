@@ -66,28 +66,28 @@ class ModuleStream:
             "group": np.int64(index // self.cfg.group_size),
         }
 
+    def _per_group(self, cache: OrderedDict, index: int, make):
+        """`make(support)` of the sample's object group, kept for the last two groups."""
+        g = index // self.cfg.group_size
+        if g not in cache:
+            cache[g] = make(self.gen.group(g).support)
+            while len(cache) > 2:
+                cache.popitem(last=False)
+        return cache[g]
+
     def _colour_table(self, index: int) -> np.ndarray:
         """The group's colour model from all its support photos, as the runtime builds it."""
-        g = index // self.cfg.group_size
-        if g not in self._colour_cache:
-            sup = self.gen.group(g).support
-            self._colour_cache[g] = colour_model(sup.images, sup.K, sup.poses,
-                                                   neutral=True)
-            while len(self._colour_cache) > 2:
-                self._colour_cache.popitem(last=False)
-        return self._colour_cache[g]
+        return self._per_group(self._colour_cache, index, lambda sup: colour_model(
+            sup.images, sup.K, sup.poses, neutral=True))
 
     def _rotated_support(self, index: int):
         """Wide crops of the group's support photos, turned by the selector rotations."""
-        g = index // self.cfg.group_size
-        if g not in self._rot_cache:
-            sup = self.gen.group(g).support
+        def make(sup):
             n = self.gen.n_support
             crops = support_crops(sup.images[:n], sup.K[:n], sup.poses[:n], sup.up, CROP_SIZE)
-            self._rot_cache[g] = (rotated_crops(crops, ROTATIONS, CROP_SIZE), crops.view_dirs)
-            while len(self._rot_cache) > 2:
-                self._rot_cache.popitem(last=False)
-        return self._rot_cache[g]
+            return rotated_crops(crops, ROTATIONS, CROP_SIZE), crops.view_dirs
+
+        return self._per_group(self._rot_cache, index, make)
 
     def _selector(self, s, index: int) -> dict:
         """All samples of a group share its first `selector_views` supports (FPS order), as

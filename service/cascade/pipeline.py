@@ -147,15 +147,19 @@ class CascadePipeline:
         """Stride-8 features of the upright crops of the first supports (FPS order)."""
         return prep.rot_f8[prep.order[: self.cfg.detector_supports], self._upright(prep)]
 
+    def detector_maps(self, prep: PreparedSupport, small: np.ndarray):
+        """Heat logits, log2 scale and offset maps of one resized, padded query image (with
+        its colour map when the detector takes one)."""
+        f8 = self.runners.features(to_chw(small[None]))[0]
+        colour = ((colour_map(prep.colour_lr, small)[None, None],)
+                  if self.runners.detector_colour else ())
+        return self.runners.detect(f8, self.detector_kernels(prep), *colour)
+
     def detect(self, prep: PreparedSupport, image: np.ndarray) -> Detection:
-        kernels = self.detector_kernels(prep)
         best = None
         for side in self.cfg.detect_max_sides:
             small, a = resize_for_detection(image, side)
-            f8 = self.runners.features(to_chw(small[None]))[0]
-            colour = ((colour_map(prep.colour_lr, small)[None, None],)
-                      if self.runners.detector_colour else ())
-            det = decode_detection(*self.runners.detect(f8, kernels, *colour), a)
+            det = decode_detection(*self.detector_maps(prep, small), a)
             if best is None or det.score > best.score:
                 best = det
         return best

@@ -46,6 +46,17 @@ def test_frozen_subnetworks_do_not_move(tmp_path):
     assert moved and all(k.startswith("refiner.") for k in moved), sorted(moved)[:5]
 
 
+def _save_as_before(model, path, section: str, keys):
+    """Save `model` with `keys` removed from its config's `section`: a checkpoint as written
+    before those options existed."""
+    model.save(path)
+    ckpt = torch.load(path, weights_only=False)
+    for key in keys:
+        del ckpt["config"][section][key]
+    torch.save(ckpt, path)
+    return path
+
+
 def test_warm_start_into_a_widened_refiner_keeps_its_outputs(tmp_path):
     """A checkpoint without the similarity channels warm-starts the new refiner: the first
     conv gains zero weights for the new channels, so the stage predicts exactly as before;
@@ -60,12 +71,7 @@ def test_warm_start_into_a_widened_refiner_keeps_its_outputs(tmp_path):
     cpu = PROFILES["cpu"]
     old_cfg = replace(cpu, refiner=replace(cpu.refiner, similarity=False, match_sizes=()))
     old = Cas6D(old_cfg, pretrained=False)
-    path = tmp_path / "old.pt"
-    old.save(path)
-    ckpt = torch.load(path, weights_only=False)
-    for key in ("similarity", "match_sizes"):  # as written before the options existed
-        del ckpt["config"]["refiner"][key]
-    torch.save(ckpt, path)
+    path = _save_as_before(old, tmp_path / "old.pt", "refiner", ("similarity", "match_sizes"))
     loaded = Cas6D.load(path)[0].cfg.refiner
     assert loaded.similarity is False and loaded.match_sizes == ()
 
@@ -101,12 +107,7 @@ def test_warm_start_into_a_detector_with_adapter_and_colour_keeps_its_outputs(tm
     cpu = PROFILES["cpu"]
     old = Cas6D(replace(cpu, detector=replace(cpu.detector, adapter=False, colour=False)),
                 pretrained=False)
-    path = tmp_path / "old.pt"
-    old.save(path)
-    ckpt = torch.load(path, weights_only=False)
-    for key in ("adapter", "colour"):  # as written before the options existed
-        del ckpt["config"]["detector"][key]
-    torch.save(ckpt, path)
+    path = _save_as_before(old, tmp_path / "old.pt", "detector", ("adapter", "colour"))
     loaded = Cas6D.load(path)[0]
     assert loaded.detector.adapter is None and not loaded.cfg.detector.colour
 
