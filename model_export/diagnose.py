@@ -10,6 +10,9 @@ Rotation response: the true pose turned about each camera axis, and each stage a
 undo it (right sign %, mean correction / turn).
 Detector: on LM-O queries, how often the heat-map peak is within one stride-8 cell of the
 true centre, and the predicted object size at the true cell over the true size.
+Framing: on LM-O queries, the box the initial poses are built on (centre and size) against
+the true one, for the detector's highest peak, the peak the selector verifies, and after
+the box search.
 Selector: on LM-O queries cropped at the true centre and size (so detection errors do not
 count), how often its first / first three views are the support view nearest to the true
 viewpoint, and the angle between the true viewpoint and the first view's.
@@ -106,9 +109,11 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             "max_target_error": float(np.abs(np.abs(true) - turn).max())}
 
 
-def _lmo_objects(model: Cas6D, root: str, objects, shots: int, limit: int):
-    """(object id, task, prepared support, pipeline) per LM-O object, on torch runners."""
-    runners, cfg = TorchRunners(model), CascadeConfig()
+def _lmo_objects(model, root: str, objects, shots: int, limit: int):
+    """(object id, task, prepared support, pipeline) per LM-O object, on torch runners for a
+    `Cas6D` model, or on the runners given (e.g. the shipped onnxruntime sessions)."""
+    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
+    cfg = CascadeConfig()
     pipe = CascadePipeline(runners, cfg)
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit)
@@ -135,6 +140,35 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             rows.append({"object": obj, "side": side, "n": len(near),
                          "peak_within_1_cell": float(np.mean(near)),
                          "median_size_ratio_at_true_cell": float(np.median(ratio))})
+    return rows
+
+
+def framing_report(model, root: str, objects, shots: int, limit: int) -> list[dict]:
+    """Centre error (object diameters) and |log2| size error of the box the initial poses are
+    built on: the detector's highest peak, the verified peak, and the searched box.  `model`
+    is a `Cas6D` or a set of runners."""
+    rows = []
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
+        frame = task.support.frame
+        errs: dict[str, list] = {"peak": [], "verified": [], "searched": []}
+        for q in task.queries:
+            image = q.read_image()
+            pose = frame.normalise_pose(q.pose)
+            centre = project_points(q.K, pose, np.zeros((1, 3)))[0]
+            scale = apparent_scale(q.K, pose)
+            dets = pipe.detect(prep, image, pipe.cfg.detect_peaks)
+            verified, logits = pipe.verify(prep, image, q.K, dets)
+            searched = pipe.search_box(prep, image, q.K, verified, logits)
+            for name, d in zip(errs, (dets[0], verified, searched), strict=True):
+                errs[name].append((np.linalg.norm(d.center - centre) / (scale * CROP_FILL *
+                                                                       CROP_SIZE),
+                                   abs(np.log2(d.scale / scale))))
+        for name, e in errs.items():
+            e = np.asarray(e)
+            rows.append({"object": obj, "box": name, "n": len(e),
+                         "centre_within_0.1d": float(np.mean(e[:, 0] < 0.1)),
+                         "median_centre_err_d": float(np.median(e[:, 0])),
+                         "median_abs_log2_size_err": float(np.median(e[:, 1]))})
     return rows
 
 
@@ -175,6 +209,7 @@ def main(argv=None) -> None:
                          "'mesh_prob=1,recolor_prob=0' (textured asset meshes only)")
     ap.add_argument("--skip-detector", action="store_true")
     ap.add_argument("--skip-selector", action="store_true")
+    ap.add_argument("--skip-framing", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -214,11 +249,19 @@ def main(argv=None) -> None:
     for r in sel:
         print(f"| {r['object']} | {r['n']} | {100 * r['top1']:.0f} | {100 * r['top3']:.0f} | "
               f"{r['median_view_err_deg']:.1f} |")
+    frame = [] if args.skip_framing else framing_report(
+        model, args.lmo, objects, args.shots, args.limit)
+    print("\n| object | box | n | centre within 0.1 diameter % | median centre error (diameters) "
+          "| median abs log2 size error |")
+    print("|---|---|---|---|---|---|")
+    for r in frame:
+        print(f"| {r['object']} | {r['box']} | {r['n']} | {100 * r['centre_within_0.1d']:.0f} | "
+              f"{r['median_centre_err_d']:.3f} | {r['median_abs_log2_size_err']:.3f} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
-                       "detector": det, "selector": sel}, f,
+                       "detector": det, "selector": sel, "framing": frame}, f,
                       indent=1)
 
 

@@ -43,12 +43,12 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "paper-k1": ("paper", 1, {}),
     "shipped": ("shipped", 3, {}),
     "shipped-k1": ("shipped", 1, {}),
-    "fast": ("shipped", 1, {"detect_max_sides": [256]}),
+    "fast": ("shipped", 1, {"detect_max_sides": [256], "box_search": []}),
     "shipped-spinning": ("shipped", 3, {"spinning": True}),
     "shipped-arena": ("shipped", 3, {"arena": True}),
     "paper-arena": ("paper", 3, {"arena": True}),
 }
-STAGES = ("detector", "selector", "refiner", "total")
+STAGES = ("detector", "box_search", "selector", "refiner", "total")
 
 
 def _queries(root: Path, obj: int, shots: int, n: int):

@@ -94,6 +94,14 @@ def run_all(args) -> dict:
             res["ablation"][f"stages = {s}"] = run_eval(
                 f"abl_stages{s}", [*abl, "--top-k", "3", "--stages", str(s)], out, reuse)
         res["ablation"]["stages = 3"] = res["ablation"]["K = 3"]
+        off = ["--option", "box_search=[]"]
+        one = [*off, "--option", "detect_peaks=1"]
+        for label, slug, opts in (("box search off", "nosearch", off),
+                                  ("1 peak, box search off", "nosearch_1peak", one)):
+            for s in (0, 3):
+                res["ablation"][label + (", stages = 0" if s == 0 else "")] = run_eval(
+                    f"abl_{slug}_stages{s}", [*abl, "--top-k", "3", "--stages", str(s), *opts],
+                    out, reuse)
         res["ablation"]["head = bins"] = res["ablation"]["K = 3"]
         if args.regression_model_dir:
             res["ablation"]["head = regression"] = run_eval(
@@ -149,7 +157,10 @@ def ablation_table(abl: dict, limit: int) -> str:
     if "head = regression" not in abl:
         lines.append("| head = regression | - | not trained | - | - | - | - |")
     return "\n".join(lines) + (f"\n\nLM-O objects 1, 5, 12 at 32 shots, first {limit} queries "
-                               "per object; `stages = 0` is the selector's initial pose.")
+                               "per object; `stages = 0` is the selector's initial pose; "
+                               "`box search off` keeps the chosen peak's box as decoded, and "
+                               "`1 peak` takes the detector's highest peak unchecked (the "
+                               "pipeline before the box search).")
 
 
 # ------------------------------------------------------------------ figures

@@ -15,6 +15,7 @@ class CascadeConfig:
     stages: int = 3  # how many refiner stages to run (<= the model's)
     detect_max_sides: tuple[int, ...] = (320,)  # query long side(s) for detection, /32
     detector_supports: int = 16
+    detect_peaks: int = 3  # heat-map peaks verified by the selector; 1 = the highest only
     refiner_supports: int = 6
     # support views turned to the nearest prepared rotation, features cached per object
     # ("nearest"), or cut and run through the feature network per query ("exact")
@@ -26,10 +27,24 @@ class CascadeConfig:
     # ("confidence"). "initial" is the default while the confidence head ranks worse
     # (LM-O, shipped cpu-2: K=3 median rotation error 76° by confidence, 51° for K=1)
     rank: str = "initial"
+    # box search: rounds of (centre step / object diameter, log2 scale step); each round
+    # tries the 3 x 3 centres x 3 scales around the current box and keeps the crop the
+    # selector finds most like the supports (its logits' log-sum-exp over the views kept)
+    box_search: tuple[tuple[float, float], ...] = ((0.08, 0.15), (0.04, 0.07))
+    box_search_views: int = 4  # views scored in the search: the selector's first ones
 
     def __post_init__(self) -> None:
         if self.rank not in ("confidence", "initial"):
             raise ValueError(f"option rank must be 'confidence' or 'initial', got {self.rank!r}")
+        for r in self.box_search:
+            if len(r) != 2 or not all(np.isfinite(r)) or min(r) < 0:
+                raise ValueError(f"option box_search: each round is [centre step, log2 scale "
+                                 f"step], both >= 0; got {list(r)!r}")
+        if self.detect_peaks < 1:
+            raise ValueError(f"option detect_peaks must be >= 1, got {self.detect_peaks!r}")
+        if self.box_search_views < 1:
+            raise ValueError(f"option box_search_views must be >= 1, got "
+                             f"{self.box_search_views!r}")
 
 
 def refiner_matching(refiner: dict) -> tuple[tuple[int, np.ndarray] | None, ...]:

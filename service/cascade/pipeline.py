@@ -1,4 +1,5 @@
-"""Query path: detector -> selector top-K -> K candidates through the refiner stages -> best.
+"""Query path: detector peaks -> checked and framed by the selector -> selector top-K ->
+K candidates through the refiner stages -> best.
 
 All geometry comes from `service.geometry`; the networks are reached only
 through `StageRunners`, so this file is the single orchestration for the
@@ -96,6 +97,7 @@ class Detection:
     center: np.ndarray  # (2,) pixels in the query
     scale: float  # object diameter in px / (fill * crop size)
     score: float  # sigmoid of the heat-map peak
+    logit: float = float("nan")  # the heat-map peak's logit
 
     def box(self, crop_size: int) -> np.ndarray:
         half = 0.5 * self.scale * CROP_FILL * crop_size
@@ -110,6 +112,11 @@ class Candidate:
     pose: np.ndarray  # normalised object -> query camera
     stage_poses: list
     confidence: float = float("nan")
+
+
+def _logsumexp(x: np.ndarray) -> float:
+    m = float(np.max(x))
+    return m + float(np.log(np.exp(np.asarray(x, float) - m).sum()))
 
 
 def _sigmoid(x: float) -> float:
@@ -129,12 +136,23 @@ def resize_for_detection(image: np.ndarray, max_side: int) -> tuple[np.ndarray, 
 def decode_detection(heat: np.ndarray, log2_scale: np.ndarray, offset: np.ndarray,
                      factor: float, stride: int = 8) -> Detection:
     """Argmax cell -> centre (sub-cell offset in cells), scale and score in the original image."""
+    return decode_peaks(heat, log2_scale, offset, factor, 1, stride)[0]
+
+
+def decode_peaks(heat: np.ndarray, log2_scale: np.ndarray, offset: np.ndarray, factor: float,
+                 n: int, stride: int = 8) -> list[Detection]:
+    """The `n` highest local maxima (3 x 3) of the heat map as detections, highest first."""
     h = heat[0]
-    i, j = np.unravel_index(int(np.argmax(h)), h.shape)
-    u = stride * (j + 0.5 + offset[0, 0, i, j]) - 0.5
-    v = stride * (i + 0.5 + offset[0, 1, i, j]) - 0.5
-    center = (np.array([u, v]) + 0.5) / factor - 0.5
-    return Detection(center, float(2.0 ** log2_scale[0, i, j]) / factor, _sigmoid(h[i, j]))
+    ys, xs = np.nonzero(h >= cv2.dilate(h, np.ones((3, 3), np.uint8)))
+    out = []
+    for k in np.argsort(-h[ys, xs], kind="stable")[:n]:
+        i, j = ys[k], xs[k]
+        u = stride * (j + 0.5 + offset[0, 0, i, j]) - 0.5
+        v = stride * (i + 0.5 + offset[0, 1, i, j]) - 0.5
+        center = (np.array([u, v]) + 0.5) / factor - 0.5
+        out.append(Detection(center, float(2.0 ** log2_scale[0, i, j]) / factor,
+                             _sigmoid(h[i, j]), float(h[i, j])))
+    return out
 
 
 class CascadePipeline:
@@ -155,22 +173,35 @@ class CascadePipeline:
                   if self.runners.detector_colour else ())
         return self.runners.detect(f8, self.detector_kernels(prep), *colour)
 
-    def detect(self, prep: PreparedSupport, image: np.ndarray) -> Detection:
-        best = None
+    def detect(self, prep: PreparedSupport, image: np.ndarray, peaks: int = 1
+               ) -> list[Detection]:
+        """The `peaks` highest heat-map peaks at each detection size, highest first."""
+        found = []
         for side in self.cfg.detect_max_sides:
             small, a = resize_for_detection(image, side)
-            det = decode_detection(*self.detector_maps(prep, small), a)
-            if best is None or det.score > best.score:
-                best = det
-        return best
+            found += decode_peaks(*self.detector_maps(prep, small), a, peaks)
+        return sorted(found, key=lambda d: -d.logit)
+
+    def verify(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
+               dets: list[Detection]) -> tuple[Detection, np.ndarray]:
+        """The detection whose crop the selector finds most like the supports (log-sum-exp of
+        its logits plus the peak's logit), and that crop's selector logits (N,R).  The
+        detector alone takes the wrong blob for 12-34 % of the LM-O queries; the selector
+        compares the candidate crop with every support view."""
+        f8 = self.runners.features(to_chw(np.stack([self._crop(image, K, d) for d in dets])))[0]
+        logits = [self.selector_logits(prep, f8[i:i + 1])[0] for i in range(len(dets))]
+        i = int(np.argmax([_logsumexp(lg) + d.logit for lg, d in zip(logits, dets,
+                                                                       strict=True)]))
+        return dets[i], logits[i]
+
+    def _crop(self, image: np.ndarray, K: np.ndarray, det: Detection) -> np.ndarray:
+        return ray_crop(K, det.center, det.scale, size=self.cfg.crop_size).warp(image)
 
     def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
                top_k: int) -> list[Candidate]:
         size = self.cfg.crop_size
-        crop = ray_crop(K, det.center, det.scale, size=size).warp(image)
-        f8 = self.runners.features(to_chw(crop[None]))[0]
-        logits, residual = self.runners.select(f8, prep.rot_f8[None], prep.view_dirs[None])
-        logits, residual = logits[0], residual[0]
+        crop = self._crop(image, K, det)
+        logits, residual = self.selector_logits(prep, self.runners.features(to_chw(crop[None]))[0])
         best_rot = logits.argmax(1)
         view_score = logits.max(1)
         out = []
@@ -181,6 +212,47 @@ class CascadePipeline:
                                 size=size)
             out.append(Candidate(int(v), angle, float(view_score[v]), pose, [pose]))
         return out
+
+    def selector_logits(self, prep: PreparedSupport, crop_f8: np.ndarray,
+                        views: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Selector logits and residual angles (N,R) of one query crop's f8 (1,C,16,16)
+        against every support view, or only against `views`."""
+        f8, dirs = prep.rot_f8, prep.view_dirs
+        if views is not None:
+            f8, dirs = f8[views], dirs[views]
+        logits, residual = self.runners.select(crop_f8, f8[None], dirs[None])
+        return logits[0], residual[0]
+
+    def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
+                   det: Detection, logits: np.ndarray) -> Detection:
+        """The detection moved to the nearby centre and scale whose crop the selector finds
+        most like the support views (`CascadeConfig.box_search`); `logits` (N,R) are the
+        selector's on the detection's own crop and pick the views scored.  The detector's
+        stride-8 peak and scale head leave errors of a few pixels and 10-20 % in size,
+        which the initial pose turns into image-plane and depth errors; the selector's
+        evidence peaks where the query crop is framed as the support crops are.  Each
+        round tries the 3 x 3 centres x 3 scales around the box so far and keeps the best
+        (scale and centre moved one at a time scored worse on LM-O)."""
+        rounds = self.cfg.box_search
+        if not rounds:
+            return det
+        views = np.argsort(-logits.max(1))[: self.cfg.box_search_views]
+        centre, scale = np.asarray(det.center, float), float(det.scale)
+        for frac, step in rounds:
+            diam = scale * CROP_FILL * self.cfg.crop_size
+            boxes = [(centre + frac * diam * np.array([dx, dy]), scale * 2.0 ** (ls * step))
+                     for ls in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+            centre, scale = boxes[int(np.argmax(self._evidence(prep, image, K, boxes, views)))]
+        return Detection(centre, scale, det.score, det.logit)
+
+    def _evidence(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, boxes,
+                  views: np.ndarray) -> np.ndarray:
+        """Log-sum-exp of the selector's logits over `views` for the crop of each (centre,
+        scale) box."""
+        crops = np.stack([self._crop(image, K, Detection(c, s, 0.0)) for c, s in boxes])
+        f8 = self.runners.features(to_chw(crops))[0]
+        return np.array([_logsumexp(self.selector_logits(prep, f8[i:i + 1], views)[0])
+                         for i in range(len(boxes))])
 
     def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                cands: list[Candidate], stages: int) -> None:
@@ -243,8 +315,14 @@ class CascadePipeline:
         stages = min(stages, len(self.runners.refiner_sizes))
         det = None
         if prior_pose is None:
-            det = self.detect(prep, image)
+            dets = self.detect(prep, image, self.cfg.detect_peaks)
             timing["detector"] = _ms(t0)
+            t1 = time.perf_counter()
+            det = dets[0]
+            if len(dets) > 1 or self.cfg.box_search:
+                det, logits = self.verify(prep, image, K, dets)
+                det = self.search_box(prep, image, K, det, logits)
+            timing["box_search"] = _ms(t1)
             t1 = time.perf_counter()
             cands = self.select(prep, image, K, det, top_k)
             timing["selector"] = _ms(t1)

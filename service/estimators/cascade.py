@@ -49,6 +49,10 @@ class CascadeEstimator(Estimator):
             align=extra.get("align", base.align),
             rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
             rank=extra.get("rank", base.rank),
+            box_search=tuple(tuple(float(v) for v in r)
+                             for r in extra.get("box_search", base.box_search)),
+            box_search_views=int(extra.get("box_search_views", base.box_search_views)),
+            detect_peaks=int(extra.get("detect_peaks", base.detect_peaks)),
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
