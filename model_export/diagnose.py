@@ -37,7 +37,14 @@ from service.cascade.pipeline import (
     stage_inputs,
 )
 from service.datasets.bop import prepare_task
-from service.geometry import CROP_FILL, CROP_SIZE, apparent_scale, camera_centers, project_points
+from service.geometry import (
+    CROP_FILL,
+    CROP_SIZE,
+    ObjectFrame,
+    apparent_scale,
+    camera_centers,
+    project_points,
+)
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners
@@ -143,6 +150,31 @@ def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
     return rows
 
 
+def _framing_errors(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
+                    centre: np.ndarray, scale: float, errs: dict) -> None:
+    """Append (centre error / diameter, |log2 size error|) of the highest peak, the checked
+    peak and the searched box of one query to `errs`."""
+    dets = pipe.detect(prep, image, pipe.cfg.detect_peaks)
+    checked, logits = pipe.verify(prep, image, K, dets)
+    searched = pipe.search_box(prep, image, K, checked, logits)
+    for name, d in zip(("peak", "verified", "searched"), (dets[0], checked, searched),
+                       strict=True):
+        errs.setdefault(name, []).append((
+            np.linalg.norm(d.center - centre) / (scale * CROP_FILL * CROP_SIZE),
+            abs(np.log2(d.scale / scale))))
+
+
+def _framing_rows(obj, errs: dict) -> list[dict]:
+    rows = []
+    for name, e in errs.items():
+        e = np.asarray(e)
+        rows.append({"object": obj, "box": name, "n": len(e),
+                     "centre_within_0.1d": float(np.mean(e[:, 0] < 0.1)),
+                     "median_centre_err_d": float(np.median(e[:, 0])),
+                     "median_abs_log2_size_err": float(np.median(e[:, 1]))})
+    return rows
+
+
 def framing_report(model, root: str, objects, shots: int, limit: int) -> list[dict]:
     """Centre error (object diameters) and |log2| size error of the box the initial poses are
     built on: the detector's highest peak, the verified peak, and the searched box.  `model`
@@ -150,26 +182,40 @@ def framing_report(model, root: str, objects, shots: int, limit: int) -> list[di
     rows = []
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
         frame = task.support.frame
-        errs: dict[str, list] = {"peak": [], "verified": [], "searched": []}
+        errs: dict[str, list] = {}
         for q in task.queries:
-            image = q.read_image()
             pose = frame.normalise_pose(q.pose)
-            centre = project_points(q.K, pose, np.zeros((1, 3)))[0]
-            scale = apparent_scale(q.K, pose)
-            dets = pipe.detect(prep, image, pipe.cfg.detect_peaks)
-            verified, logits = pipe.verify(prep, image, q.K, dets)
-            searched = pipe.search_box(prep, image, q.K, verified, logits)
-            for name, d in zip(errs, (dets[0], verified, searched), strict=True):
-                errs[name].append((np.linalg.norm(d.center - centre) / (scale * CROP_FILL *
-                                                                       CROP_SIZE),
-                                   abs(np.log2(d.scale / scale))))
-        for name, e in errs.items():
-            e = np.asarray(e)
-            rows.append({"object": obj, "box": name, "n": len(e),
-                         "centre_within_0.1d": float(np.mean(e[:, 0] < 0.1)),
-                         "median_centre_err_d": float(np.median(e[:, 0])),
-                         "median_abs_log2_size_err": float(np.median(e[:, 1]))})
+            _framing_errors(pipe, prep, q.read_image(), q.K,
+                            project_points(q.K, pose, np.zeros((1, 3)))[0],
+                            apparent_scale(q.K, pose), errs)
+        rows += _framing_rows(obj, errs)
     return rows
+
+
+def synthetic_framing_report(model, groups: int, per_group: int, seed: int = 999,
+                             synth: dict | None = None) -> list[dict]:
+    """`framing_report` on held-out synthetic objects (detector validation scenes, 16-view
+    support sets; `synth` overrides their SynthConfig), all queries pooled: a check of the
+    box search on data it was not tuned on."""
+    from service.support import SupportSet, SupportView
+
+    from .synth import SynthConfig, make_generator
+
+    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
+    cfg = SynthConfig(split="val", **(synth or {}))
+    gen = make_generator("detector", seed, cfg)
+    pipe = CascadePipeline(runners, CascadeConfig())
+    errs: dict[str, list] = {}
+    for g in range(groups):
+        sup = gen.group(g).support
+        views = [SupportView(img, k, p) for img, k, p in zip(sup.images, sup.K, sup.poses,
+                                                             strict=True)]
+        support = SupportSet(f"synthetic-{g}", ObjectFrame(np.zeros(3), 2.0, sup.up), views)
+        prep = prepare_support(support, runners, pipe.cfg)
+        for i in range(per_group):
+            smp = gen(g * cfg.group_size + i)
+            _framing_errors(pipe, prep, smp.image, smp.K, smp.center, smp.scale, errs)
+    return _framing_rows("synthetic", errs)
 
 
 def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) -> list[dict]:
@@ -207,9 +253,17 @@ def main(argv=None) -> None:
     ap.add_argument("--synth", default="",
                     help="SynthConfig overrides of the refiner's validation objects, e.g. "
                          "'mesh_prob=1,recolor_prob=0' (textured asset meshes only)")
+    ap.add_argument("--skip-refiner", action="store_true")
     ap.add_argument("--skip-detector", action="store_true")
     ap.add_argument("--skip-selector", action="store_true")
     ap.add_argument("--skip-framing", action="store_true")
+    ap.add_argument("--synthetic-framing", type=int, default=0, metavar="GROUPS",
+                    help="also the framing table on this many held-out synthetic objects "
+                         "(8 queries each)")
+    ap.add_argument("--synth-framing", default="",
+                    help="SynthConfig overrides of those objects' scenes, e.g. "
+                         "'detector_session_bg=1' (queries against the support capture's "
+                         "own background photos)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -217,17 +271,20 @@ def main(argv=None) -> None:
     model, _ = Cas6D.load(args.checkpoint)
     model.eval()
     synth = parse_synth(args.synth)
-    ref, chained = refiner_report(model, args.val_batches, synth=synth)
+    ref, chained, resp = [], {}, []
+    if not args.skip_refiner:
+        ref, chained = refiner_report(model, args.val_batches, synth=synth)
+        resp = [rotation_response(model, s, synth=synth)
+                for s in range(model.cfg.refiner.stages)]
     print("| stage | component | mean abs predicted | mean abs true | correlation |")
     print("|---|---|---|---|---|")
     for r in ref:
         print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
               f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
-    stages = model.cfg.refiner.stages
-    print("\nchained median point error (object radii, mean over batches): start "
-          f"{chained['s1_before']:.3f} -> " +
-          " / ".join(f"{chained[f's{i + 1}_after']:.3f}" for i in range(stages)))
-    resp = [rotation_response(model, s, synth=synth) for s in range(model.cfg.refiner.stages)]
+    if chained:
+        print("\nchained median point error (object radii, mean over batches): start "
+              f"{chained['s1_before']:.3f} -> " + " / ".join(
+                  f"{chained[f's{i + 1}_after']:.3f}" for i in range(model.cfg.refiner.stages)))
     print("\n| stage | turn (rad) | samples | right sign % | mean correction / turn |")
     print("|---|---|---|---|---|")
     for r in resp:
@@ -251,6 +308,9 @@ def main(argv=None) -> None:
               f"{r['median_view_err_deg']:.1f} |")
     frame = [] if args.skip_framing else framing_report(
         model, args.lmo, objects, args.shots, args.limit)
+    if args.synthetic_framing:
+        frame += synthetic_framing_report(model, args.synthetic_framing, 8,
+                                          synth=parse_synth(args.synth_framing))
     print("\n| object | box | n | centre within 0.1 diameter % | median centre error (diameters) "
           "| median abs log2 size error |")
     print("|---|---|---|---|---|---|")
