@@ -17,6 +17,7 @@ import pytest
 from service.cascade import CascadeConfig, CascadePipeline
 from service.cascade.pipeline import Detection, decode_detection, decode_peaks
 from service.geometry import CROP_FILL
+from tests.shared_data import LMO, needs_lmo
 
 SIZE = 128
 K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
@@ -155,3 +156,20 @@ def test_peaks_are_local_maxima_highest_first():
 def test_detect_peaks_must_be_positive():
     with pytest.raises(ValueError, match="detect_peaks"):
         CascadeConfig(detect_peaks=0)
+
+
+@needs_lmo
+def test_cascade_estimator_takes_the_options():
+    from service.datasets import bop
+    from service.estimators import EstimatorOptions, build_estimator
+
+    support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
+    est = build_estimator("cascade", support, EstimatorOptions(
+        extra={"box_search": [], "detect_peaks": 1}))
+    assert est.pipeline.cfg.box_search == () and est.pipeline.cfg.detect_peaks == 1
+    est = build_estimator("cascade", support, EstimatorOptions(
+        extra={"box_search": [[0.1, 0.2], [0.05, 0.1]], "box_search_views": 2}))
+    assert est.pipeline.cfg.box_search == ((0.1, 0.2), (0.05, 0.1))
+    assert est.pipeline.cfg.box_search_views == 2
+    with pytest.raises(ValueError, match="box_search"):
+        build_estimator("cascade", support, EstimatorOptions(extra={"box_search": [[0.1]]}))
