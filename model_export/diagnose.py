@@ -155,7 +155,7 @@ def _framing_errors(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarra
     """Append (centre error / diameter, |log2 size error|) of the highest peak, the checked
     peak and the searched box of one query to `errs`."""
     dets = pipe.detect(prep, image, pipe.cfg.detect_peaks)
-    checked, logits = pipe.verify(prep, image, K, dets)
+    checked, (logits, _) = pipe.verify(prep, image, K, dets)
     searched = pipe.search_box(prep, image, K, checked, logits)
     for name, d in zip(("peak", "verified", "searched"), (dets[0], checked, searched),
                        strict=True):
@@ -241,6 +241,14 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) ->
     return rows
 
 
+def _print_table(head: list[str], rows: list[list], first: bool = False) -> None:
+    """A markdown table on stdout, after a blank line unless it is the first."""
+    print(("" if first else "\n") + "| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for r in rows:
+        print("| " + " | ".join(str(c) for c in r) + " |")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
@@ -276,47 +284,39 @@ def main(argv=None) -> None:
         ref, chained = refiner_report(model, args.val_batches, synth=synth)
         resp = [rotation_response(model, s, synth=synth)
                 for s in range(model.cfg.refiner.stages)]
-    print("| stage | component | mean abs predicted | mean abs true | correlation |")
-    print("|---|---|---|---|---|")
-    for r in ref:
-        print(f"| {r['stage']} | {r['component']} | {r['mean_abs_pred']:.3f} | "
-              f"{r['mean_abs_true']:.3f} | {r['corr']:.2f} |")
+    _print_table(["stage", "component", "mean abs predicted", "mean abs true", "correlation"],
+                 [[r["stage"], r["component"], f"{r['mean_abs_pred']:.3f}",
+                   f"{r['mean_abs_true']:.3f}", f"{r['corr']:.2f}"] for r in ref], first=True)
     if chained:
         print("\nchained median point error (object radii, mean over batches): start "
               f"{chained['s1_before']:.3f} -> " + " / ".join(
                   f"{chained[f's{i + 1}_after']:.3f}" for i in range(model.cfg.refiner.stages)))
-    print("\n| stage | turn (rad) | samples | right sign % | mean correction / turn |")
-    print("|---|---|---|---|---|")
-    for r in resp:
-        print(f"| {r['stage']} | {r['turn']} | {r['n']} | {100 * r['sign_agreement']:.0f} | "
-              f"{r['gain']:.2f} |")
+    _print_table(["stage", "turn (rad)", "samples", "right sign %", "mean correction / turn"],
+                 [[r["stage"], r["turn"], r["n"], f"{100 * r['sign_agreement']:.0f}",
+                   f"{r['gain']:.2f}"] for r in resp])
     objects = [int(o) for o in args.objects.split(",")]
     det = [] if args.skip_detector else detector_report(
         model, args.lmo, objects, args.shots, args.limit,
         tuple(int(s) for s in args.sides.split(",")))
-    print("\n| object | detection side | n | peak within 1 cell % | size ratio at true cell |")
-    print("|---|---|---|---|---|")
-    for r in det:
-        print(f"| {r['object']} | {r['side']} | {r['n']} | {100 * r['peak_within_1_cell']:.0f} | "
-              f"{r['median_size_ratio_at_true_cell']:.2f} |")
+    _print_table(["object", "detection side", "n", "peak within 1 cell %",
+                  "size ratio at true cell"],
+                 [[r["object"], r["side"], r["n"], f"{100 * r['peak_within_1_cell']:.0f}",
+                   f"{r['median_size_ratio_at_true_cell']:.2f}"] for r in det])
     sel = [] if args.skip_selector else selector_report(
         model, args.lmo, objects, args.shots, args.limit)
-    print("\n| object | n | selector top-1 % | top-3 % | median view error (deg) |")
-    print("|---|---|---|---|---|")
-    for r in sel:
-        print(f"| {r['object']} | {r['n']} | {100 * r['top1']:.0f} | {100 * r['top3']:.0f} | "
-              f"{r['median_view_err_deg']:.1f} |")
+    _print_table(["object", "n", "selector top-1 %", "top-3 %", "median view error (deg)"],
+                 [[r["object"], r["n"], f"{100 * r['top1']:.0f}", f"{100 * r['top3']:.0f}",
+                   f"{r['median_view_err_deg']:.1f}"] for r in sel])
     frame = [] if args.skip_framing else framing_report(
         model, args.lmo, objects, args.shots, args.limit)
     if args.synthetic_framing:
         frame += synthetic_framing_report(model, args.synthetic_framing, 8,
                                           synth=parse_synth(args.synth_framing))
-    print("\n| object | box | n | centre within 0.1 diameter % | median centre error (diameters) "
-          "| median abs log2 size error |")
-    print("|---|---|---|---|---|---|")
-    for r in frame:
-        print(f"| {r['object']} | {r['box']} | {r['n']} | {100 * r['centre_within_0.1d']:.0f} | "
-              f"{r['median_centre_err_d']:.3f} | {r['median_abs_log2_size_err']:.3f} |")
+    _print_table(["object", "box", "n", "centre within 0.1 diameter %",
+                  "median centre error (diameters)", "median abs log2 size error"],
+                 [[r["object"], r["box"], r["n"], f"{100 * r['centre_within_0.1d']:.0f}",
+                   f"{r['median_centre_err_d']:.3f}", f"{r['median_abs_log2_size_err']:.3f}"]
+                  for r in frame])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,

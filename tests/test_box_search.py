@@ -120,8 +120,8 @@ def test_verify_takes_the_peak_the_selector_recognises(scene):
     runners, prep, image = scene
     blob = Detection(np.array([80.0, 400.0]), TRUE_SCALE, 0.95, 3.0)  # empty background
     obj = Detection(CENTRE + 2.0, TRUE_SCALE, 0.7, 0.8)
-    det, logits = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
-    assert det is obj and logits.shape == (6, 5)
+    det, (logits, residual) = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
+    assert det is obj and logits.shape == residual.shape == (6, 5)
     det, _ = CascadePipeline(runners).verify(prep, image, K, [blob])
     assert det is blob
 

@@ -183,25 +183,36 @@ class CascadePipeline:
         return sorted(found, key=lambda d: -d.logit)
 
     def verify(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-               dets: list[Detection]) -> tuple[Detection, np.ndarray]:
+               dets: list[Detection]) -> tuple[Detection, tuple[np.ndarray, np.ndarray]]:
         """The detection whose crop the selector finds most like the supports (log-sum-exp of
-        its logits plus the peak's logit), and that crop's selector logits (N,R).  The
-        detector alone takes the wrong blob for 12-34 % of the LM-O queries; the selector
-        compares the candidate crop with every support view."""
-        f8 = self.runners.features(to_chw(np.stack([self._crop(image, K, d) for d in dets])))[0]
-        logits = [self.selector_logits(prep, f8[i:i + 1])[0] for i in range(len(dets))]
-        i = int(np.argmax([_logsumexp(lg) + d.logit for lg, d in zip(logits, dets,
-                                                                       strict=True)]))
-        return dets[i], logits[i]
+        its logits plus the peak's logit), and that crop's selector logits and residual
+        angles (N,R).  The detector alone takes the wrong blob for 12-34 % of the LM-O
+        queries; the selector compares the candidate crop with every support view."""
+        outs = self._crop_logits(prep, image, K, [(d.center, d.scale) for d in dets])
+        i = int(np.argmax([_logsumexp(lg) + d.logit for (lg, _), d in zip(outs, dets,
+                                                                            strict=True)]))
+        return dets[i], outs[i]
 
-    def _crop(self, image: np.ndarray, K: np.ndarray, det: Detection) -> np.ndarray:
-        return ray_crop(K, det.center, det.scale, size=self.cfg.crop_size).warp(image)
+    def _crop(self, image: np.ndarray, K: np.ndarray, centre, scale: float) -> np.ndarray:
+        return ray_crop(K, centre, scale, size=self.cfg.crop_size).warp(image)
+
+    def _crop_logits(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, boxes,
+                     views: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Selector (logits, residuals) of the crop of each (centre, scale) box, the crops'
+        features computed in one batch."""
+        crops = np.stack([self._crop(image, K, c, s) for c, s in boxes])
+        f8 = self.runners.features(to_chw(crops))[0]
+        return [self.selector_logits(prep, f8[i:i + 1], views) for i in range(len(boxes))]
 
     def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
-               top_k: int) -> list[Candidate]:
+               top_k: int, selected: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> list[Candidate]:
+        """Top-K candidates from the selector on the detection's crop; `selected` is the
+        selector's (logits, residuals) on that very crop when already computed."""
         size = self.cfg.crop_size
-        crop = self._crop(image, K, det)
-        logits, residual = self.selector_logits(prep, self.runners.features(to_chw(crop[None]))[0])
+        if selected is None:
+            selected = self._crop_logits(prep, image, K, [(det.center, det.scale)])[0]
+        logits, residual = selected
         best_rot = logits.argmax(1)
         view_score = logits.max(1)
         out = []
@@ -226,8 +237,9 @@ class CascadePipeline:
     def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                    det: Detection, logits: np.ndarray) -> Detection:
         """The detection moved to the nearby centre and scale whose crop the selector finds
-        most like the support views (`CascadeConfig.box_search`); `logits` (N,R) are the
-        selector's on the detection's own crop and pick the views scored.  The detector's
+        most like the support views (`CascadeConfig.box_search`), or `det` itself when the
+        search is off; `logits` (N,R) are the selector's on the detection's own crop and
+        pick the views scored.  The detector's
         stride-8 peak and scale head leave errors of a few pixels and 10-20 % in size,
         which the initial pose turns into image-plane and depth errors; the selector's
         evidence peaks where the query crop is framed as the support crops are.  Each
@@ -242,17 +254,10 @@ class CascadePipeline:
             diam = scale * CROP_FILL * self.cfg.crop_size
             boxes = [(centre + frac * diam * np.array([dx, dy]), scale * 2.0 ** (ls * step))
                      for ls in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-            centre, scale = boxes[int(np.argmax(self._evidence(prep, image, K, boxes, views)))]
+            evidence = [_logsumexp(lg) for lg, _ in self._crop_logits(prep, image, K, boxes,
+                                                                       views)]
+            centre, scale = boxes[int(np.argmax(evidence))]
         return Detection(centre, scale, det.score, det.logit)
-
-    def _evidence(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, boxes,
-                  views: np.ndarray) -> np.ndarray:
-        """Log-sum-exp of the selector's logits over `views` for the crop of each (centre,
-        scale) box."""
-        crops = np.stack([self._crop(image, K, Detection(c, s, 0.0)) for c, s in boxes])
-        f8 = self.runners.features(to_chw(crops))[0]
-        return np.array([_logsumexp(self.selector_logits(prep, f8[i:i + 1], views)[0])
-                         for i in range(len(boxes))])
 
     def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                cands: list[Candidate], stages: int) -> None:
@@ -318,13 +323,15 @@ class CascadePipeline:
             dets = self.detect(prep, image, self.cfg.detect_peaks)
             timing["detector"] = _ms(t0)
             t1 = time.perf_counter()
-            det = dets[0]
+            det, selected = dets[0], None
             if len(dets) > 1 or self.cfg.box_search:
-                det, logits = self.verify(prep, image, K, dets)
-                det = self.search_box(prep, image, K, det, logits)
+                checked, selected = self.verify(prep, image, K, dets)
+                det = self.search_box(prep, image, K, checked, selected[0])
+                if det is not checked:  # the search moved the box: a new crop to select on
+                    selected = None
             timing["box_search"] = _ms(t1)
             t1 = time.perf_counter()
-            cands = self.select(prep, image, K, det, top_k)
+            cands = self.select(prep, image, K, det, top_k, selected)
             timing["selector"] = _ms(t1)
         else:  # tracking / external initialiser: one (3,4) prior or K of them (K,3,4)
             priors = np.asarray(prior_pose, float).reshape(-1, 3, 4)
