@@ -284,11 +284,12 @@ def bop_queries(task) -> tuple[list[EvalQuery], EvalTarget]:
 def evaluate_bop_object(root, scene: int, obj_id: int, shots: int, estimator_name: str,
                         limit: int | None = None, options: EstimatorOptions | None = None, *,
                         min_visib: float = 0.7, progress: bool = False,
-                        fail_fast: bool = False) -> tuple[dict, list[dict]]:
+                        fail_fast: bool = False, skip: int = 0) -> tuple[dict, list[dict]]:
     """One object of one BOP scene at one shot count -> (summary row, per-query records)."""
     from .datasets import bop
 
-    task = bop.prepare_task(root, scene, obj_id, shots, limit=limit, min_visib=min_visib)
+    task = bop.prepare_task(root, scene, obj_id, shots, limit=limit, min_visib=min_visib,
+                            skip=skip)
     queries, target = bop_queries(task)
     keys = {"dataset": "bop", "scene": int(scene), "object": int(obj_id), "shots": int(shots),
             "estimator": estimator_name}
@@ -454,6 +455,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--scene", type=int, default=2)
     b.add_argument("--objects", type=_ints, default=[1, 5, 12])
     b.add_argument("--min-visib", type=float, default=0.7)
+    b.add_argument("--skip", type=int, default=0,
+                   help="leave out the first N queries (e.g. those a setting was tuned on)")
     d = sub.add_parser("dtu", help="DTU MVS scan (cameras.json)")
     common(d, _SHARED / "dtu_scan24", "16")
     return p
@@ -476,7 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if args.dataset == "bop":
                     row, records = evaluate_bop_object(
                         args.root, args.scene, obj_id, shots, name, args.limit, options,
-                        min_visib=args.min_visib, progress=progress, fail_fast=args.fail_fast)
+                        min_visib=args.min_visib, progress=progress, fail_fast=args.fail_fast,
+                        skip=args.skip)
                 else:
                     row, records = evaluate_dtu(args.root, shots, name, args.limit, options,
                                                 progress=progress, fail_fast=args.fail_fast)

@@ -164,8 +164,14 @@ def test_lmo_support_selection(obj_id):
     assert spread(sup16) > spread(eligible[:16])
     _, q_lim = bop.split_support_queries(anns, 16, obj.box_center, limit=5)
     assert [key(a) for a in q_lim] == [key(a) for a in q16[:5]]
+    # held-out slice: the queries after the first 50, with the same supports
+    sup_held, q_held = bop.split_support_queries(anns, 16, obj.box_center, skip=50, limit=5)
+    assert [key(a) for a in sup_held] == [key(a) for a in sup16]
+    assert [key(a) for a in q_held] == [key(a) for a in q16[50:55]]
     with pytest.raises(ValueError):
         bop.split_support_queries(anns, 16, obj.box_center, min_visib=1.01)
+    with pytest.raises(ValueError, match="skip"):
+        bop.split_support_queries(anns, 16, obj.box_center, skip=-1)
 
 
 @needs_lmo

@@ -179,12 +179,15 @@ def fps_order(annotations: list[BopAnnotation], center, k: int | None = None) ->
 
 
 def split_support_queries(annotations: list[BopAnnotation], shots: int, center,
-                          min_visib: float = MIN_VISIB, limit: int | None = None
-                          ) -> tuple[list[BopAnnotation], list[BopAnnotation]]:
+                          min_visib: float = MIN_VISIB, limit: int | None = None,
+                          skip: int = 0) -> tuple[list[BopAnnotation], list[BopAnnotation]]:
     """Design §7: support = first `shots` of the FPS order among annotations with
-    visib_fract >= `min_visib`; queries = all other annotations (image order), the first
-    `limit` of them when given.  Every prefix of the support list is itself spread, so
-    the 16-shot set is the first half of the 32-shot set."""
+    visib_fract >= `min_visib`; queries = all other annotations (image order), after the
+    first `skip` and the first `limit` of the rest when given.  Every prefix of the support
+    list is itself spread, so the 16-shot set is the first half of the 32-shot set.  `skip`
+    leaves out queries a setting was chosen on, so that the rest measure it held out."""
+    if skip < 0:
+        raise ValueError(f"skip must be >= 0, got {skip}")
     eligible = [a for a in annotations if a.visib_fract >= min_visib]
     if len(eligible) < shots:
         raise ValueError(f"only {len(eligible)} annotations with visib_fract >= {min_visib}, "
@@ -192,7 +195,7 @@ def split_support_queries(annotations: list[BopAnnotation], shots: int, center,
     order = fps_order(eligible, center, shots)
     support = [eligible[i] for i in order]
     chosen = {(a.image_id, a.inst) for a in support}
-    queries = [a for a in annotations if (a.image_id, a.inst) not in chosen]
+    queries = [a for a in annotations if (a.image_id, a.inst) not in chosen][skip:]
     if limit is not None:
         queries = queries[:limit]
     return support, queries
@@ -231,10 +234,11 @@ class BopTask:
 
 def prepare_task(root: str | Path, scene: int, obj_id: int, shots: int, *,
                  limit: int | None = None, min_visib: float = MIN_VISIB,
-                 split: str = "test") -> BopTask:
+                 split: str = "test", skip: int = 0) -> BopTask:
     obj = load_object(root, obj_id)
     anns = load_scene_annotations(root, scene, obj_id, split)
     if not anns:
         raise ValueError(f"object {obj_id} has no annotations in scene {scene}")
-    sup, queries = split_support_queries(anns, shots, obj.box_center, min_visib, limit)
+    sup, queries = split_support_queries(anns, shots, obj.box_center, min_visib, limit,
+                                         skip)
     return BopTask(obj, sup, queries, build_support_set(obj, sup))
