@@ -69,7 +69,7 @@ def run_all(args) -> dict:
     out = args.runs
     reuse = args.reuse
     lmo = ["bop", "--root", str(args.lmo), "--scene", "2", "--objects", "1,5,12"]
-    res: dict = {"main": {}, "ablation": {}, "dtu": ([], [])}
+    res: dict = {"main": {}, "heldout": {}, "ablation": {}, "dtu": ([], [])}
     for spec in args.estimators:
         name, opts = parse_spec(spec)
         res["main"][spec] = run_eval(f"lmo_{_slug(spec)}", [
@@ -77,6 +77,12 @@ def run_all(args) -> dict:
             out, reuse)
         for r in res["main"][spec][0]:
             r["estimator"] = spec
+        if args.heldout:  # every query after the first `limit`: none was used to choose a setting
+            res["heldout"][spec] = run_eval(f"heldout_lmo_{_slug(spec)}", [
+                *lmo, "--estimator", name, *opts, "--shots", "16,32", "--skip",
+                str(args.limit)], out, reuse)
+            for r in res["heldout"][spec][0]:
+                r["estimator"] = spec
         rows, recs = run_eval(f"dtu_{_slug(spec)}", ["dtu", "--root", str(args.dtu), "--shots",
                                                      "16", "--estimator", name, *opts], out, reuse)
         for r in rows:
@@ -102,6 +108,10 @@ def run_all(args) -> dict:
                 res["ablation"][label + (", stages = 0" if s == 0 else "")] = run_eval(
                     f"abl_{slug}_stages{s}", [*abl, "--top-k", "3", "--stages", str(s), *opts],
                     out, reuse)
+        for s in (0, 3):  # best of K in the order the selector gave (the ranker before)
+            res["ablation"]["rank = initial" + (", stages = 0" if s == 0 else "")] = run_eval(
+                f"abl_rank-initial_stages{s}", [*abl, "--top-k", "3", "--stages", str(s),
+                                                "--option", "rank=initial"], out, reuse)
         res["ablation"]["head = bins"] = res["ablation"]["K = 3"]
         if args.regression_model_dir:
             res["ablation"]["head = regression"] = run_eval(
@@ -121,7 +131,8 @@ def _mean(rows, key):
 
 
 def main_table(main: dict) -> str:
-    """Paper-style: one row per object (and the mean), ADD(S)-0.1d / Prj-5 per method and shots."""
+    """Paper-style: one row per object (and the mean), ADD(S)-0.1d / Prj-5 per method and shots.
+    The mean is over the objects (each object's rate counts once, whatever its query count)."""
     ests = list(main)
     head = ["object"] + [f"`{e}` {s}-shot" for s in (16, 32) for e in ests]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
@@ -158,9 +169,11 @@ def ablation_table(abl: dict, limit: int) -> str:
         lines.append("| head = regression | - | not trained | - | - | - | - |")
     return "\n".join(lines) + (f"\n\nLM-O objects 1, 5, 12 at 32 shots, first {limit} queries "
                                "per object; `stages = 0` is the selector's initial pose; "
-                               "`box search off` keeps the chosen peak's box as decoded, and "
+                               "`box search off` keeps the chosen peak's box as decoded, "
                                "`1 peak` takes the detector's highest peak unchecked (the "
-                               "pipeline before the box search).")
+                               "pipeline before the box search), and `rank = initial` keeps "
+                               "the selector's order of the K candidates instead of ranking "
+                               "them by agreement.")
 
 
 # ------------------------------------------------------------------ figures
@@ -308,6 +321,8 @@ def command_line(args) -> str:
                                  ("--figure-estimator", args.figure_estimator, "cascade")):
         if value != default:
             parts.append(f"{flag} {value}")
+    if not args.heldout:
+        parts.append("--no-heldout")
     return " ".join(parts)
 
 
@@ -316,12 +331,23 @@ def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
     all_rows = [r for rows, _ in main.values() for r in rows]
     cascade_rows = [r for spec, (rows, _) in main.items() if spec.startswith("cascade")
                     for r in rows]
+    heldout_cascade = [r for spec, (rows, _) in res["heldout"].items()
+                       if spec.startswith("cascade") for r in rows]
     summary = [
         "Main table (ADD(S)-0.1d % / Prj-5 %), LM-O scene 2, objects 1, 5, 12, first "
         f"{args.limit} queries per object:", "", main_table(main), "",
         "DTU scan 24 (16 support views, the rest queries; Prj-5 = reprojection of the "
         "extent box corners):", "", markdown_table(res["dtu"][0]),
     ]
+    if res["heldout"]:
+        n = {r["object"]: r["n_queries"] for rows, _ in res["heldout"].values() for r in rows
+             if r["shots"] == 32}
+        summary += ["", f"Held out: the same, on every query after the first {args.limit} per "
+                    f"object ({', '.join(f'{n[o]}' for o in sorted(n))} queries of objects "
+                    f"{', '.join(str(o) for o in sorted(n))} at 32 shots). The settings chosen "
+                    f"on LM-O (the box search's and the ranker's) were picked on the first "
+                    f"{args.limit}; these queries played no part:", "",
+                    main_table(res["heldout"])]
     if res["ablation"]:
         summary += ["", f"Ablation (`{args.ablation_estimator}`):", "",
                     ablation_table(res["ablation"], args.ablation_limit)]
@@ -336,7 +362,9 @@ def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
         *summary, "",
         "## All rows", "", markdown_table(all_rows), "",
         "## Per-stage errors of the cascade", "", stage_table(cascade_rows) or "(no cascade rows)",
-        "", "## Figures", "", *figs, "",
+        "", *(["## Per-stage errors of the cascade, held-out queries", "",
+               stage_table(heldout_cascade), ""] if heldout_cascade else []),
+        "## Figures", "", *figs, "",
     ])
     readme_block = "\n".join([
         BEGIN,
@@ -376,6 +404,8 @@ def main(argv=None) -> int:
     ap.add_argument("--docs", type=Path, default=ROOT / "docs")
     ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
     ap.add_argument("--reuse", action="store_true", help="read finished runs instead of rerunning")
+    ap.add_argument("--no-heldout", dest="heldout", action="store_false",
+                    help="skip the held-out table (LM-O queries after the first --limit)")
     ap.add_argument("--no-readme", action="store_true")
     args = ap.parse_args(argv)
     t0 = time.time()

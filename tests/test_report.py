@@ -41,3 +41,32 @@ def test_update_readme_replaces_only_the_block(tmp_path):
     (tmp_path / "bare.md").write_text("no markers")
     with pytest.raises(SystemExit, match="no"):
         report.update_readme(tmp_path / "bare.md", "x")
+
+
+def test_heldout_runs_skip_the_tuning_queries(monkeypatch, tmp_path):
+    """The held-out table evaluates every query after the first `--limit` (the ones LM-O
+    settings were chosen on), with the same estimator options, and is printed."""
+    calls = {}
+
+    def fake_run_eval(name, argv, out, reuse, env=None):
+        calls[name] = argv
+        obj = [5, 12]
+        return [_row("x", o, s, 0.1, 0.2, rot_err_median_deg=10.0, trans_err_median=5.0,
+                     proj_median=4.0, iou50=0.9) for o in obj for s in (16, 32)], []
+
+    monkeypatch.setattr(report, "run_eval", fake_run_eval)
+    args = report.argparse.Namespace(
+        runs=tmp_path, reuse=False, lmo=tmp_path, dtu=tmp_path, limit=50,
+        estimators=["nearest-view", "cascade:rank=initial"], heldout=True,
+        ablation_estimator="", ablation_limit=20, figure_estimator="cascade")
+    res = report.run_all(args)
+    held = calls["heldout_lmo_cascade_rank-initial"]
+    assert held[held.index("--skip") + 1] == "50" and "--limit" not in held
+    assert held[held.index("--option") + 1] == "rank=initial"
+    main = calls["lmo_cascade_rank-initial"]
+    assert main[main.index("--limit") + 1] == "50" and "--skip" not in main
+    _, block = report.write_results(res, args, 1.0)
+    assert "every query after the first 50 per object (10, 10 queries of objects 5, 12" in block
+    args.heldout = False
+    assert report.run_all(args)["heldout"] == {}
+    assert report.command_line(args).endswith("--no-heldout")
