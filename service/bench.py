@@ -43,6 +43,7 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "paper-k1": ("paper", 1, {}),
     "shipped": ("shipped", 3, {}),
     "shipped-k1": ("shipped", 1, {}),
+    "shipped-rank-initial": ("shipped", 3, {"rank": "initial"}),  # best of K unranked
     "fast": ("shipped", 1, {"detect_max_sides": [256], "box_search": []}),
     "shipped-spinning": ("shipped", 3, {"spinning": True}),
     "shipped-arena": ("shipped", 3, {"arena": True}),

@@ -8,6 +8,8 @@ import numpy as np
 
 from ..geometry.cascade import rotation_hypotheses
 
+RANKS = ("initial", "confidence", "consensus")
+
 
 @dataclass(frozen=True)
 class CascadeConfig:
@@ -22,11 +24,13 @@ class CascadeConfig:
     align: str = "nearest"
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128
-    # best of K: keep the order the candidates came in, the selector's score or the
-    # initialiser's own ranking ("initial"), or sort by the refiner's confidence
-    # ("confidence"). "initial" is the default while the confidence head ranks worse
-    # (LM-O, shipped cpu-2: K=3 median rotation error 76° by confidence, 51° for K=1)
-    rank: str = "initial"
+    # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
+    # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
+    # in the order the candidates came in, the selector's score or the initialiser's own
+    # ranking ("initial"), or by the refiner's confidence ("confidence"; ranks worse: LM-O,
+    # cpu-2, K=3 median rotation error 76° against 51° for K=1)
+    rank: str = "consensus"
+    consensus_deg: float = 30.0
     # box search: rounds of (centre step / object diameter, log2 scale step); each round
     # tries the 3 x 3 centres x 3 scales around the current box and keeps the crop the
     # selector finds most like the supports (its logits' log-sum-exp over the views kept)
@@ -34,8 +38,12 @@ class CascadeConfig:
     box_search_views: int = 4  # views scored in the search: the selector's first ones
 
     def __post_init__(self) -> None:
-        if self.rank not in ("confidence", "initial"):
-            raise ValueError(f"option rank must be 'confidence' or 'initial', got {self.rank!r}")
+        if self.rank not in RANKS:
+            raise ValueError(f"option rank must be one of {', '.join(map(repr, RANKS))}, "
+                             f"got {self.rank!r}")
+        if not (np.isfinite(self.consensus_deg) and self.consensus_deg > 0):
+            raise ValueError(f"option consensus_deg must be a positive number of degrees, got "
+                             f"{self.consensus_deg!r}")
         for r in self.box_search:
             if len(r) != 2 or not all(np.isfinite(r)) or min(r) < 0:
                 raise ValueError(f"option box_search: each round is [centre step, log2 scale "

@@ -34,6 +34,7 @@ from ..geometry.cascade import (
 )
 from .config import CascadeConfig
 from .prepare import PreparedSupport, to_chw
+from .ranking import consensus_order
 from .runners import StageRunners
 
 
@@ -340,7 +341,11 @@ class CascadePipeline:
         if stages > 0:
             self.refine(prep, image, K, cands, stages)
         timing["refiner"] = _ms(t2)
-        if stages > 0 and self.cfg.rank == "confidence":
+        if self.cfg.rank == "consensus":
+            order = consensus_order(np.stack([c.pose[:, :3] for c in cands]),
+                                    [c.select_logit for c in cands], self.cfg.consensus_deg)
+            cands = [cands[i] for i in order]
+        elif stages > 0 and self.cfg.rank == "confidence":
             cands.sort(key=lambda c: -c.confidence)
         timing["total"] = _ms(t0)
         return {"detection": det, "candidates": cands, "timing_ms": timing}
