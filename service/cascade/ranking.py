@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import rotation_angle
+
 
 def pairwise_rotation_deg(rotations: np.ndarray) -> np.ndarray:
-    """(K,3,3) rotations -> (K,K) angles between them in degrees."""
+    """(K,3,3) rotations -> (K,K) angles between them in degrees (K is 3 to 7)."""
     R = np.asarray(rotations, float)
-    rel = np.einsum("iab,jac->ijbc", R, R)  # R_i^T R_j
-    cos = (np.trace(rel, axis1=2, axis2=3) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return np.degrees([[rotation_angle(a, b) for b in R] for a in R])
 
 
 def consensus_scores(rotations: np.ndarray, logits, tau_deg: float) -> np.ndarray:
