@@ -36,6 +36,7 @@ from service.cascade.pipeline import (
     stack_grids,
     stage_inputs,
 )
+from service.cascade.prepare import to_chw
 from service.datasets.bop import prepare_task
 from service.geometry import (
     CROP_FILL,
@@ -116,21 +117,23 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             "max_target_error": float(np.abs(np.abs(true) - turn).max())}
 
 
-def _lmo_objects(model, root: str, objects, shots: int, limit: int):
+def _lmo_objects(model, root: str, objects, shots: int, limit: int, skip: int = 0):
     """(object id, task, prepared support, pipeline) per LM-O object, on torch runners for a
-    `Cas6D` model, or on the runners given (e.g. the shipped onnxruntime sessions)."""
+    `Cas6D` model, or on the runners given (e.g. the shipped onnxruntime sessions); the
+    queries after the first `skip` (the held-out ones with `skip` = 50), at most `limit`
+    (0: all)."""
     runners = TorchRunners(model) if isinstance(model, Cas6D) else model
     cfg = CascadeConfig()
     pipe = CascadePipeline(runners, cfg)
     for obj in objects:
-        task = prepare_task(root, 2, obj, shots, limit=limit)
+        task = prepare_task(root, 2, obj, shots, limit=limit or None, skip=skip)
         yield obj, task, prepare_support(task.support, runners, cfg), pipe
 
 
 def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
-                    sides=(320,)) -> list[dict]:
+                    sides=(320,), skip: int = 0) -> list[dict]:
     rows = []
-    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         for side in sides:
             near, ratio = [], []
             for q in task.queries:
@@ -175,12 +178,13 @@ def _framing_rows(obj, errs: dict) -> list[dict]:
     return rows
 
 
-def framing_report(model, root: str, objects, shots: int, limit: int) -> list[dict]:
+def framing_report(model, root: str, objects, shots: int, limit: int,
+                   skip: int = 0) -> list[dict]:
     """Centre error (object diameters) and |log2| size error of the box the initial poses are
     built on: the detector's highest peak, the verified peak, and the searched box.  `model`
     is a `Cas6D` or a set of runners."""
     rows = []
-    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         frame = task.support.frame
         errs: dict[str, list] = {}
         for q in task.queries:
@@ -218,26 +222,50 @@ def synthetic_framing_report(model, groups: int, per_group: int, seed: int = 999
     return _framing_rows("synthetic", errs)
 
 
-def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int) -> list[dict]:
+def feature_cosine(query_f8: np.ndarray, support_f8: np.ndarray, radius: float = 0.8
+                   ) -> np.ndarray:
+    """(C,h,w) query and (N,R,C,h,w) support maps -> (N,R) mean cosine of the feature vectors
+    cell by cell, over the cells within `radius` of the crop centre (in half-widths): the
+    untrained baseline a selector on these features should beat."""
+    h, w = query_f8.shape[1:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    disk = np.hypot((yy - (h - 1) / 2) / (h / 2), (xx - (w - 1) / 2) / (w / 2)) <= radius
+    q = query_f8 / (np.linalg.norm(query_f8, axis=0, keepdims=True) + 1e-6)
+    sup = support_f8 / (np.linalg.norm(support_f8, axis=2, keepdims=True) + 1e-6)
+    return np.einsum("chw,nrchw->nr", q * disk, sup) / disk.sum()
+
+
+def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
+                    skip: int = 0) -> list[dict]:
+    """On true boxes: how near the query's viewpoint the selector's first view is, and the
+    same for the view whose features are most like the query's (`feature_cosine`)."""
     rows = []
-    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit):
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         frame = task.support.frame
-        top1, top3, err = [], [], []
+        top1, top3, err, cos_top1, cos_err = [], [], [], [], []
         for q in task.queries:
             pose = frame.normalise_pose(q.pose)
             det = Detection(project_points(q.K, pose, np.zeros((1, 3)))[0],
                             apparent_scale(q.K, pose), 1.0)
-            views = [c.view for c in pipe.select(prep, q.read_image(), q.K, det, 3)]
+            image = q.read_image()
+            f8 = pipe.runners.features(to_chw(pipe._crop(image, q.K, det.center,
+                                                          det.scale)[None]))[0]
+            selected = pipe.selector_logits(prep, f8)
+            views = [c.view for c in pipe.select(prep, image, q.K, det, 3, selected)]
+            by_cosine = int(np.argmax(feature_cosine(f8[0], prep.rot_f8).max(1)))
             g = camera_centers([pose])[0]
             cosines = prep.view_dirs @ (g / np.linalg.norm(g))
             true = int(np.argmax(cosines))
             top1.append(views[0] == true)
             top3.append(true in views)
-            cos = float(cosines[views[0]])
-            err.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            cos_top1.append(by_cosine == true)
+            err.append(np.degrees(np.arccos(np.clip(float(cosines[views[0]]), -1.0, 1.0))))
+            cos_err.append(np.degrees(np.arccos(np.clip(float(cosines[by_cosine]), -1.0, 1.0))))
         rows.append({"object": obj, "n": len(top1), "top1": float(np.mean(top1)),
                      "top3": float(np.mean(top3)), "median_view_err_deg": float(np.median(err)),
-                     "chance_top1": 1.0 / len(prep.view_dirs)})
+                     "chance_top1": 1.0 / len(prep.view_dirs),
+                     "cosine_top1": float(np.mean(cos_top1)),
+                     "cosine_median_view_err_deg": float(np.median(cos_err))})
     return rows
 
 
@@ -256,7 +284,10 @@ def main(argv=None) -> None:
     ap.add_argument("--lmo", default="../shared/data/lmo")
     ap.add_argument("--objects", default="1,5,12")
     ap.add_argument("--shots", type=int, default=32)
-    ap.add_argument("--limit", type=int, default=20)
+    ap.add_argument("--limit", type=int, default=20, help="LM-O queries per object (0: all)")
+    ap.add_argument("--skip", type=int, default=0,
+                    help="leave out the first N LM-O queries per object (50: the report's "
+                         "held-out queries)")
     ap.add_argument("--sides", default="320")
     ap.add_argument("--synth", default="",
                     help="SynthConfig overrides of the refiner's validation objects, e.g. "
@@ -297,18 +328,20 @@ def main(argv=None) -> None:
     objects = [int(o) for o in args.objects.split(",")]
     det = [] if args.skip_detector else detector_report(
         model, args.lmo, objects, args.shots, args.limit,
-        tuple(int(s) for s in args.sides.split(",")))
+        tuple(int(s) for s in args.sides.split(",")), args.skip)
     _print_table(["object", "detection side", "n", "peak within 1 cell %",
                   "size ratio at true cell"],
                  [[r["object"], r["side"], r["n"], f"{100 * r['peak_within_1_cell']:.0f}",
                    f"{r['median_size_ratio_at_true_cell']:.2f}"] for r in det])
     sel = [] if args.skip_selector else selector_report(
-        model, args.lmo, objects, args.shots, args.limit)
-    _print_table(["object", "n", "selector top-1 %", "top-3 %", "median view error (deg)"],
+        model, args.lmo, objects, args.shots, args.limit, args.skip)
+    _print_table(["object", "n", "selector top-1 %", "top-3 %", "median view error (deg)",
+                  "feature cosine top-1 %", "its median view error (deg)"],
                  [[r["object"], r["n"], f"{100 * r['top1']:.0f}", f"{100 * r['top3']:.0f}",
-                   f"{r['median_view_err_deg']:.1f}"] for r in sel])
+                   f"{r['median_view_err_deg']:.1f}", f"{100 * r['cosine_top1']:.0f}",
+                   f"{r['cosine_median_view_err_deg']:.1f}"] for r in sel])
     frame = [] if args.skip_framing else framing_report(
-        model, args.lmo, objects, args.shots, args.limit)
+        model, args.lmo, objects, args.shots, args.limit, args.skip)
     if args.synthetic_framing:
         frame += synthetic_framing_report(model, args.synthetic_framing, 8,
                                           synth=parse_synth(args.synth_framing))

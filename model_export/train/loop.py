@@ -48,6 +48,9 @@ def parse(argv=None) -> argparse.Namespace:
                     help="weight of the rotation term of the per-component point loss")
     ap.add_argument("--refiner-ce", type=float, default=None,
                     help="weight of the refiner's bin cross-entropy (default: the profile's)")
+    ap.add_argument("--selector-soft-deg", type=float, default=None,
+                    help="soft view targets: exp(-(angle to the query viewpoint / this)^2) "
+                         "over the support views instead of a one-hot nearest view")
     ap.add_argument("--synth-refiner", default="",
                     help="SynthConfig overrides for the refiner's training stream, e.g. "
                          "'mesh_prob=0.6,plain_prob=0.15' (validation keeps the defaults)")
@@ -187,7 +190,8 @@ def main(argv=None) -> None:
     acc: dict[str, list] = {}
     train_kw = {"refiner": {"fresh": args.refiner_fresh,
                             "disentangle": args.refiner_loss == "disentangled",
-                            "rot_weight": args.refiner_rot_weight, "ce_weight": args.refiner_ce}}
+                            "rot_weight": args.refiner_rot_weight, "ce_weight": args.refiner_ce},
+                "selector": {"soft_deg": args.selector_soft_deg}}
     while step < args.steps and (time.time() - t0) / 60 < args.time_limit:
         opt.zero_grad(set_to_none=True)
         for m in modules:
@@ -230,7 +234,9 @@ def main(argv=None) -> None:
 
 
 def _metric_keys(module: str) -> list[str]:
-    return {"detector": ["loss", "peak_hit"], "selector": ["loss", "top1", "top3", "res_err_deg"],
+    return {"detector": ["loss", "peak_hit"],
+            "selector": ["loss", "top1", "top3", "res_err_deg", "view_err_deg",
+                         "view_err_best_deg"],
             "refiner": ["loss", "s1_before", "s1_after", "s2_before", "s2_after", "s3_before",
                         "s3_after"]}[module]
 

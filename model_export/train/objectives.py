@@ -108,24 +108,57 @@ def _near(heat: torch.Tensor, k: int, j: int) -> bool:
     return abs(idx // heat.shape[1] - k) <= 1 and abs(idx % heat.shape[1] - j) <= 1
 
 
-def selector_loss(model: Cas6D, b: dict):
+def selector_loss(model: Cas6D, b: dict, soft_deg: float | None = None):
     q = _chw(b["query"])
-    bsz, n, r = b["supports"].shape[:3]
+    n, r = b["supports"].shape[1:3]
     q8 = model.features(q)[0]
     s8 = _group_features(model, b, (n, r))
     logits, residual = model.selector(q8, s8, torch.from_numpy(b["view_dirs"]).float())
-    tv = torch.from_numpy(b["target_view"])
-    tr = torch.from_numpy(b["target_rot"])
+    return selector_objective(logits, residual, b, soft_deg)
+
+
+def soft_view_targets(view_cos: torch.Tensor, soft_deg: float) -> torch.Tensor:
+    """(B,N) target distribution over the support views: exp(-(angle / soft_deg)^2) of each
+    view's angle to the query viewpoint, normalised.  Views a few degrees apart are almost
+    equally good starts; a one-hot target on the nearest asks the selector to tell them
+    apart and treats the runner-up like a view from the far side."""
+    ang = torch.rad2deg(torch.arccos(view_cos.clamp(-1.0, 1.0)))
+    w = torch.exp(-(ang / float(soft_deg)) ** 2)
+    return w / w.sum(1, keepdim=True)
+
+
+def selector_objective(logits: torch.Tensor, residual: torch.Tensor, b: dict,
+                       soft_deg: float | None = None):
+    """Loss and statistics of selector outputs (B,N,R).  Default: cross-entropy over every
+    (view, rotation) pair against the nearest view at its nearest rotation.  With `soft_deg`:
+    cross-entropy of the views (log-sum-exp over rotations) against `soft_view_targets`,
+    plus cross-entropy over the nearest view's rotations.  Both add the residual angle's L1."""
+    bsz, _, r = logits.shape
+    tv = torch.from_numpy(np.asarray(b["target_view"]))
+    tr = torch.from_numpy(np.asarray(b["target_rot"]))
+    view_cos = torch.from_numpy(np.asarray(b["view_cos"], np.float32))
     flat_t = tv * r + tr
-    ce = F.cross_entropy(logits.reshape(bsz, -1), flat_t)
-    res = residual.reshape(bsz, -1)[torch.arange(bsz), flat_t]
-    l_res = (res - torch.from_numpy(b["target_residual"])).abs().mean()
+    logits = logits.float()
+    if soft_deg:
+        views = torch.logsumexp(logits, 2)
+        target = soft_view_targets(view_cos, soft_deg)
+        ce = -(target * F.log_softmax(views, 1)).sum(1).mean() + F.cross_entropy(
+            logits[torch.arange(bsz), tv], tr)
+    else:
+        ce = F.cross_entropy(logits.reshape(bsz, -1), flat_t)
+    res = residual.float().reshape(bsz, -1)[torch.arange(bsz), flat_t]
+    l_res = (res - torch.from_numpy(np.asarray(b["target_residual"], np.float32))).abs().mean()
     loss = ce + 2.0 * l_res
     view_rank = logits.amax(2).argsort(1, descending=True)
     top1 = (view_rank[:, 0] == tv).float().mean()
     top3 = (view_rank[:, :3] == tv[:, None]).any(1).float().mean()
+    # how far the chosen view is from the query viewpoint, against the nearest view's distance
+    chosen = view_cos[torch.arange(bsz), view_rank[:, 0]]
+    view_err = torch.rad2deg(torch.arccos(chosen.clamp(-1.0, 1.0))).mean()
+    best_err = torch.rad2deg(torch.arccos(view_cos.amax(1).clamp(-1.0, 1.0))).mean()
     return loss, {"loss": loss.item(), "top1": float(top1), "top3": float(top3),
-                  "res_err_deg": float(np.degrees(l_res.item()))}
+                  "res_err_deg": float(np.degrees(l_res.item())),
+                  "view_err_deg": float(view_err), "view_err_best_deg": float(best_err)}
 
 
 def moved_pose(pose: np.ndarray, K_crop: np.ndarray, residual: np.ndarray) -> np.ndarray:

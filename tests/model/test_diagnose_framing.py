@@ -9,6 +9,7 @@ import pytest
 pytest.importorskip("torch")
 
 from model_export.diagnose import synthetic_framing_report  # noqa: E402
+from tests.shared_data import LMO, needs_lmo  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -27,3 +28,21 @@ def test_synthetic_framing_rows_cover_every_box():
         assert np.isfinite(r["median_centre_err_d"]) and r["median_abs_log2_size_err"] >= 0
     # the search starts from the checked peak and only moves it by small steps
     assert abs(rows[2]["median_centre_err_d"] - rows[1]["median_centre_err_d"]) < 0.3
+
+
+@needs_lmo
+def test_lmo_tables_take_the_held_out_queries_with_skip():
+    """`diagnose --skip 50` reads the report's held-out queries, with the same supports."""
+    from model_export.diagnose import _lmo_objects
+    from service.cascade.manifest import load_manifest
+    from service.cascade.onnx_runners import OnnxRunners
+    from service.datasets.bop import prepare_task
+    from service.estimators.cascade import MODEL_DIR
+
+    runners = OnnxRunners(load_manifest(MODEL_DIR), threads=2)
+    ((obj, task, _prep, _pipe),) = _lmo_objects(runners, str(LMO), [12], 16, 2, skip=50)
+    first = prepare_task(LMO, 2, 12, 16, limit=52)
+    assert obj == 12
+    assert [q.image_id for q in task.queries] == [q.image_id for q in first.queries[50:]]
+    assert [a.image_id for a in task.support_annotations] == [
+        a.image_id for a in first.support_annotations]
