@@ -228,6 +228,7 @@ def main(argv=None) -> None:
                 "steps": step, "profile": args.profile, "modules": modules,
                 "warm_start": args.init, "freeze": args.freeze,
                 "synth_refiner": args.synth_refiner, "synth_detector": args.synth_detector,
+                "selector_soft_deg": args.selector_soft_deg,
                 "train_minutes": round((time.time() - t0) / 60, 1)})
             plot_curves(log_path, out / "curves.png")
     log_f.close()
