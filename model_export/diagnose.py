@@ -36,7 +36,6 @@ from service.cascade.pipeline import (
     stack_grids,
     stage_inputs,
 )
-from service.cascade.prepare import to_chw
 from service.datasets.bop import prepare_task
 from service.geometry import (
     CROP_FILL,
@@ -248,19 +247,19 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             det = Detection(project_points(q.K, pose, np.zeros((1, 3)))[0],
                             apparent_scale(q.K, pose), 1.0)
             image = q.read_image()
-            f8 = pipe.runners.features(to_chw(pipe._crop(image, q.K, det.center,
-                                                          det.scale)[None]))[0]
+            f8 = pipe.crop_features(image, q.K, [(det.center, det.scale)])
             selected = pipe.selector_logits(prep, f8)
             views = [c.view for c in pipe.select(prep, image, q.K, det, 3, selected)]
             by_cosine = int(np.argmax(feature_cosine(f8[0], prep.rot_f8).max(1)))
             g = camera_centers([pose])[0]
             cosines = prep.view_dirs @ (g / np.linalg.norm(g))
+            angles = np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))
             true = int(np.argmax(cosines))
             top1.append(views[0] == true)
             top3.append(true in views)
             cos_top1.append(by_cosine == true)
-            err.append(np.degrees(np.arccos(np.clip(float(cosines[views[0]]), -1.0, 1.0))))
-            cos_err.append(np.degrees(np.arccos(np.clip(float(cosines[by_cosine]), -1.0, 1.0))))
+            err.append(float(angles[views[0]]))
+            cos_err.append(float(angles[by_cosine]))
         rows.append({"object": obj, "n": len(top1), "top1": float(np.mean(top1)),
                      "top3": float(np.mean(top3)), "median_view_err_deg": float(np.median(err)),
                      "chance_top1": 1.0 / len(prep.view_dirs),

@@ -117,13 +117,18 @@ def selector_loss(model: Cas6D, b: dict, soft_deg: float | None = None):
     return selector_objective(logits, residual, b, soft_deg)
 
 
+def view_angles_deg(view_cos: torch.Tensor) -> torch.Tensor:
+    """Angles in degrees between each support view's direction and the query's, from their
+    cosines."""
+    return torch.rad2deg(torch.arccos(view_cos.clamp(-1.0, 1.0)))
+
+
 def soft_view_targets(view_cos: torch.Tensor, soft_deg: float) -> torch.Tensor:
     """(B,N) target distribution over the support views: exp(-(angle / soft_deg)^2) of each
     view's angle to the query viewpoint, normalised.  Views a few degrees apart are almost
     equally good starts; a one-hot target on the nearest asks the selector to tell them
     apart and treats the runner-up like a view from the far side."""
-    ang = torch.rad2deg(torch.arccos(view_cos.clamp(-1.0, 1.0)))
-    w = torch.exp(-(ang / float(soft_deg)) ** 2)
+    w = torch.exp(-(view_angles_deg(view_cos) / float(soft_deg)) ** 2)
     return w / w.sum(1, keepdim=True)
 
 
@@ -153,9 +158,9 @@ def selector_objective(logits: torch.Tensor, residual: torch.Tensor, b: dict,
     top1 = (view_rank[:, 0] == tv).float().mean()
     top3 = (view_rank[:, :3] == tv[:, None]).any(1).float().mean()
     # how far the chosen view is from the query viewpoint, against the nearest view's distance
-    chosen = view_cos[torch.arange(bsz), view_rank[:, 0]]
-    view_err = torch.rad2deg(torch.arccos(chosen.clamp(-1.0, 1.0))).mean()
-    best_err = torch.rad2deg(torch.arccos(view_cos.amax(1).clamp(-1.0, 1.0))).mean()
+    angles = view_angles_deg(view_cos)
+    view_err = angles[torch.arange(bsz), view_rank[:, 0]].mean()
+    best_err = angles.amin(1).mean()
     return loss, {"loss": loss.item(), "top1": float(top1), "top3": float(top3),
                   "res_err_deg": float(np.degrees(l_res.item())),
                   "view_err_deg": float(view_err), "view_err_best_deg": float(best_err)}

@@ -201,9 +201,13 @@ class CascadePipeline:
                      views: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """Selector (logits, residuals) of the crop of each (centre, scale) box, the crops'
         features computed in one batch."""
-        crops = np.stack([self._crop(image, K, c, s) for c, s in boxes])
-        f8 = self.runners.features(to_chw(crops))[0]
+        f8 = self.crop_features(image, K, boxes)
         return [self.selector_logits(prep, f8[i:i + 1], views) for i in range(len(boxes))]
+
+    def crop_features(self, image: np.ndarray, K: np.ndarray, boxes) -> np.ndarray:
+        """Stride-8 features (B,C,16,16) of the crops of (centre, scale) boxes, one batch."""
+        crops = np.stack([self._crop(image, K, c, s) for c, s in boxes])
+        return self.runners.features(to_chw(crops))[0]
 
     def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
                top_k: int, selected: tuple[np.ndarray, np.ndarray] | None = None
