@@ -250,7 +250,7 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             f8 = pipe.crop_features(image, q.K, [(det.center, det.scale)])
             selected = pipe.selector_logits(prep, f8)
             views = [c.view for c in pipe.select(prep, image, q.K, det, 3, selected)]
-            by_cosine = int(np.argmax(feature_cosine(f8[0], prep.rot_f8).max(1)))
+            by_cosine = int(np.argmax(feature_cosine(f8[0], prep.selector_f8).max(1)))
             g = camera_centers([pose])[0]
             cosines = prep.view_dirs @ (g / np.linalg.norm(g))
             angles = np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))

@@ -53,7 +53,7 @@ def stage_specs(model: Cas6D) -> dict:
     b = _dim("batch", 1, 512)
     specs = {
         "features": (model.features, (torch.rand(2, 3, 128, 128) * 255,), ["image"],
-                     ["f8", "f4", "f2"],
+                     ["f8", "f4", "f2", *(["s8"] if cfg.feature.retrieval else [])],
                      ({0: b, 2: _dim("h32", 1, 128) * 32, 3: _dim("w32", 1, 128) * 32},)),
         "detector": detector_spec(model),
         "selector": (model.selector, (torch.randn(1, c8, 16, 16), torch.randn(1, 16, r, c8, 16, 16),

@@ -60,7 +60,7 @@ def scene():
     canonical = _disk((SIZE, SIZE), ((SIZE - 1) / 2, (SIZE - 1) / 2), CROP_FILL * SIZE)
     runners = FakeRunners()
     f8 = runners.features(canonical.transpose(2, 0, 1)[None].astype(np.float32))[0]
-    prep = SimpleNamespace(rot_f8=np.broadcast_to(f8[0], (6, 5, *f8.shape[1:])).copy(),
+    prep = SimpleNamespace(selector_f8=np.broadcast_to(f8[0], (6, 5, *f8.shape[1:])).copy(),
                            view_dirs=np.tile([0.0, 0.0, 1.0], (6, 1)))
     runners.crops = 0
     return runners, prep, _disk((480, 640), CENTRE, DIAMETER)

@@ -18,6 +18,10 @@ class FeatureConfig:
     """Shared feature extractor: frozen EfficientNet-Lite0 trunk + trainable FPN."""
 
     channels: tuple[int, int, int] = (64, 32, 16)  # at strides 8, 4, 2
+    # a second stride-8 top-down path of the selector's own (`FeatureExtractor.retrieval_map`),
+    # trained for view retrieval while the shared FPN that the detector and refiner read stays
+    # fixed; older checkpoints load with False (the selector reads the shared f8)
+    retrieval: bool = False
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
 

@@ -16,6 +16,7 @@ import json
 import math
 import time
 from contextlib import nullcontext
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,12 @@ def parse(argv=None) -> argparse.Namespace:
                          "'distractors=4:7' (busier scenes; validation keeps the defaults)")
     ap.add_argument("--freeze", default="",
                     help="sub-networks kept fixed, e.g. 'features,detector,selector' to train "
-                         "the refiner alone without moving the shared FPN")
+                         "the refiner alone without moving the shared FPN; 'fpn' is the "
+                         "feature network but its retrieval path")
+    ap.add_argument("--retrieval-head", action="store_true",
+                    help="give the selector its own stride-8 top-down path (FeatureConfig."
+                         "retrieval), started as a copy of the f8 path unless the --init "
+                         "checkpoint has one")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--ckpt-every", type=int, default=100)
@@ -101,6 +107,11 @@ def warm_start(model: Cas6D, path: str) -> str:
     model.load_state_dict({**ok, **grown}, strict=False)
     skipped = len(state) - len(ok) - len(grown)
     return f"{len(ok)} tensors copied, {len(grown)} widened, {skipped} skipped"
+
+
+def _has_retrieval(path: str) -> bool:
+    state = torch.load(path, map_location="cpu", weights_only=False)["state"]
+    return any(k.startswith("features.ret.") for k in state)
 
 
 def validate(model: Cas6D, modules, args, batches: int) -> dict:
@@ -152,9 +163,14 @@ def main(argv=None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     modules = [m for m in args.modules.split(",") if m]
-    model = Cas6D(PROFILES[args.profile])
+    cfg = PROFILES[args.profile]
+    if args.retrieval_head:
+        cfg = replace(cfg, feature=replace(cfg.feature, retrieval=True))
+    model = Cas6D(cfg)
     for name in filter(None, args.freeze.split(",")):
-        for p in getattr(model, name).parameters():
+        frozen = (model.features.fpn_parameters() if name == "fpn"
+                  else getattr(model, name).parameters())
+        for p in frozen:
             p.requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
@@ -168,6 +184,9 @@ def main(argv=None) -> None:
         print(f"resumed from {last} at step {step}", flush=True)
     elif args.init:
         print(f"initialised from {args.init}: {warm_start(model, args.init)}", flush=True)
+        if args.retrieval_head and not _has_retrieval(args.init):
+            model.features.init_retrieval_from_fpn()
+            print("retrieval path copied from the f8 path", flush=True)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(
             s / max(args.steps, 1), 1.0))), last_epoch=step - 1)
@@ -229,6 +248,7 @@ def main(argv=None) -> None:
                 "warm_start": args.init, "freeze": args.freeze,
                 "synth_refiner": args.synth_refiner, "synth_detector": args.synth_detector,
                 "selector_soft_deg": args.selector_soft_deg,
+                "retrieval_head": args.retrieval_head,
                 "train_minutes": round((time.time() - t0) / 60, 1)})
             plot_curves(log_path, out / "curves.png")
     log_f.close()

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from service.cascade.config import refiner_matching
 from service.cascade.pipeline import stack_grids, stage_inputs
+from service.cascade.runners import selector_map
 from service.geometry import CROP_SIZE
 from service.geometry.cascade import cube_points, pose_update, stage_camera
 
@@ -43,13 +44,15 @@ def _chw(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float()
 
 
-def _group_features(model: Cas6D, b: dict, crops_per_sample: tuple[int, ...]) -> torch.Tensor:
-    """f8 of each sample's support crops, computed once per object group in the batch.
-    With the feature network frozen, the f8 of a group's crops cannot change, so they are
-    also kept for the next batches of the same group (a selector group is 80 crops)."""
+def _group_features(model: Cas6D, b: dict, crops_per_sample: tuple[int, ...],
+                    selector: bool = False) -> torch.Tensor:
+    """f8 (or with `selector`, the selector's map) of each sample's support crops, computed
+    once per object group in the batch.  What the frozen parts of the feature network give
+    for a group's crops cannot change, so it is also kept for the next batches of the same
+    group (a selector group is 80 crops): the f8 itself when the FPN is frozen, the trunk
+    taps under a trainable retrieval path."""
     groups, first, inverse = np.unique(b["group"], return_index=True, return_inverse=True)
-    frozen = not any(p.requires_grad for p in model.features.parameters())
-    per_group = [_support_f8(model, b["supports"][i], frozen) for i in first]
+    per_group = [_support_f8(model, b["supports"][i], selector) for i in first]
     f8 = torch.stack(per_group).reshape(len(groups), *crops_per_sample, *per_group[0].shape[-3:])
     return f8[torch.from_numpy(inverse.reshape(-1))]
 
@@ -57,20 +60,32 @@ def _group_features(model: Cas6D, b: dict, crops_per_sample: tuple[int, ...]) ->
 _CACHED_GROUPS = 4
 
 
-def _support_f8(model: Cas6D, sup: np.ndarray, frozen: bool) -> torch.Tensor:
-    """f8 of one group's support crops (any leading shape) as (n, C, h, w)."""
-    flat = sup.reshape(-1, *sup.shape[-3:])
-    if not frozen:
-        return model.features(_chw(flat))[0]
+def _cached(model: Cas6D, kind: str, flat: np.ndarray, compute):
+    """compute(images) under no_grad, kept for the last few groups of crops seen."""
     cache = model.__dict__.setdefault("_frozen_support_f8", OrderedDict())
-    key = (flat.shape, hashlib.blake2b(np.ascontiguousarray(flat).data, digest_size=16).digest(),
+    key = (kind, flat.shape,
+           hashlib.blake2b(np.ascontiguousarray(flat).data, digest_size=16).digest(),
            torch.is_autocast_enabled("cpu"))
     if key not in cache:
         with torch.no_grad():
-            cache[key] = model.features(_chw(flat))[0]
+            cache[key] = compute(_chw(flat))
         while len(cache) > _CACHED_GROUPS:
             cache.popitem(last=False)
     return cache[key]
+
+
+def _support_f8(model: Cas6D, sup: np.ndarray, selector: bool = False) -> torch.Tensor:
+    """f8 (or the selector's map) of one group's support crops (any leading shape) as
+    (n, C, h, w)."""
+    flat = sup.reshape(-1, *sup.shape[-3:])
+    feats = model.features
+    if selector and feats.ret is not None:
+        if not any(p.requires_grad for p in feats.ret.parameters()):
+            return _cached(model, "s8", flat, lambda x: feats(x)[3])
+        return feats.retrieval_map(_cached(model, "taps", flat, feats.trunk_taps))
+    if any(p.requires_grad for p in feats.fpn_parameters()):
+        return feats(_chw(flat))[0]
+    return _cached(model, "f8", flat, lambda x: feats(x)[0])
 
 
 def detector_loss(model: Cas6D, b: dict):
@@ -111,8 +126,8 @@ def _near(heat: torch.Tensor, k: int, j: int) -> bool:
 def selector_loss(model: Cas6D, b: dict, soft_deg: float | None = None):
     q = _chw(b["query"])
     n, r = b["supports"].shape[1:3]
-    q8 = model.features(q)[0]
-    s8 = _group_features(model, b, (n, r))
+    q8 = selector_map(model.features(q))
+    s8 = _group_features(model, b, (n, r), selector=True)
     logits, residual = model.selector(q8, s8, torch.from_numpy(b["view_dirs"]).float())
     return selector_objective(logits, residual, b, soft_deg)
 

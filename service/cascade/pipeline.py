@@ -35,7 +35,7 @@ from ..geometry.cascade import (
 from .config import CascadeConfig
 from .prepare import PreparedSupport, to_chw
 from .ranking import consensus_order
-from .runners import StageRunners
+from .runners import StageRunners, selector_map
 
 
 @dataclass
@@ -205,9 +205,10 @@ class CascadePipeline:
         return [self.selector_logits(prep, f8[i:i + 1], views) for i in range(len(boxes))]
 
     def crop_features(self, image: np.ndarray, K: np.ndarray, boxes) -> np.ndarray:
-        """Stride-8 features (B,C,16,16) of the crops of (centre, scale) boxes, one batch."""
+        """The selector's stride-8 maps (B,C,16,16) of the crops of (centre, scale) boxes,
+        one batch."""
         crops = np.stack([self._crop(image, K, c, s) for c, s in boxes])
-        return self.runners.features(to_chw(crops))[0]
+        return selector_map(self.runners.features(to_chw(crops)))
 
     def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
                top_k: int, selected: tuple[np.ndarray, np.ndarray] | None = None
@@ -233,7 +234,7 @@ class CascadePipeline:
                         views: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Selector logits and residual angles (N,R) of one query crop's f8 (1,C,16,16)
         against every support view, or only against `views`."""
-        f8, dirs = prep.rot_f8, prep.view_dirs
+        f8, dirs = prep.selector_f8, prep.view_dirs
         if views is not None:
             f8, dirs = f8[views], dirs[views]
         logits, residual = self.runners.select(crop_f8, f8[None], dirs[None])

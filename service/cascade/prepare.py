@@ -4,7 +4,8 @@ Each support view is stored as a *wide* upright look-at crop (√2 × the crop
 size, same focal) so crops turned to any in-plane angle can be cut from it
 later without the full photo.  The features of every view turned by every
 selector rotation are computed here once, at all three pyramid levels: the
-detector kernels and the selector read the stride-8 maps, and the refiner
+detector kernels and the selector read the stride-8 maps (the selector its own
+when the model has a retrieval path), and the refiner
 (with `align="nearest"`) reads the stride-4/2 maps instead of re-running the
 feature network on freshly turned crops per query.  The finer maps are kept in
 float16 (they are 90 % of the bytes; the cast changes features by < 1e-3).
@@ -25,7 +26,7 @@ from ..support import SupportSet
 from .config import CascadeConfig
 from .runners import StageRunners
 
-FORMAT_VERSION = 3  # 3: colour_lr
+FORMAT_VERSION = 4  # 3: colour_lr; 4: rot_s8
 
 
 @dataclass
@@ -39,11 +40,19 @@ class PreparedSupport:
     crop_K: np.ndarray  # (N, 3, 3) intrinsics of the upright crop_size² crop
     crop_pose: np.ndarray  # (N, 3, 4) normalised object -> upright crop camera
     view_dirs: np.ndarray  # (N, 3) unit camera directions, normalised object frame
-    rot_f8: np.ndarray  # (N, R, C, 16, 16) selector features of the rotated crops
+    rot_f8: np.ndarray  # (N, R, C, 16, 16) stride-8 features of the rotated crops
     rotations: np.ndarray  # (R,) radians
     rot_f4: np.ndarray  # (N, R, C4, 32, 32) float16, stride-4 maps of the rotated crops
     rot_f2: np.ndarray  # (N, R, C2, 64, 64) float16, stride-2 maps
     colour_lr: np.ndarray  # (16³,) float32 colour model of the object (`service.colour`)
+    # (N, R, C, 16, 16) the selector's own maps of the rotated crops (`runners.selector_map`),
+    # or empty when the model has no retrieval path and the selector reads rot_f8
+    rot_s8: np.ndarray
+
+    @property
+    def selector_f8(self) -> np.ndarray:
+        """(N, R, C, 16, 16) the maps the selector compares a query crop with."""
+        return self.rot_s8 if self.rot_s8.size else self.rot_f8
 
     def rot_maps(self, level: int) -> np.ndarray:
         """Pyramid level 0/1/2 (stride 8/4/2) of every (view, rotation)."""
@@ -130,7 +139,7 @@ def prepare_support(support: SupportSet, runners: StageRunners,
                           support.normalised_poses(), frame.up, size)
     rot_images = rotated_crops(crops, rotations, size)
     n, r = rot_images.shape[:2]
-    f8, f4, f2 = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
+    f8, f4, f2, s8 = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
     return PreparedSupport(
         center=frame.center, diameter=frame.diameter, up=frame.up,
         order=farthest_point_sampling(crops.view_dirs, n), wide_crops=crops.wide_crops,
@@ -139,6 +148,7 @@ def prepare_support(support: SupportSet, runners: StageRunners,
         rot_f4=f4.reshape(n, r, *f4.shape[1:]), rot_f2=f2.reshape(n, r, *f2.shape[1:]),
         colour_lr=colour_model([v.image for v in support.views], [v.K for v in support.views],
                                support.normalised_poses(), neutral=True),
+        rot_s8=s8.reshape(n, r, *s8.shape[1:]) if s8 is not None else np.zeros(0, np.float32),
     )
 
 
@@ -148,8 +158,11 @@ def to_chw(images: np.ndarray) -> np.ndarray:
 
 
 def batched_features(runners: StageRunners, images: np.ndarray, batch: int = 32):
-    """(f8 float32, f4 float16, f2 float16) of many crops, `batch` at a time."""
+    """(f8 float32, f4 float16, f2 float16, s8 float32 or None) of many crops, `batch` at a
+    time; s8 is the selector's own map, None when the model has no retrieval path."""
     outs = [runners.features(to_chw(images[i:i + batch])) for i in range(0, len(images), batch)]
+    s8 = (np.concatenate([o[3] for o in outs]).astype(np.float32) if len(outs[0]) > 3
+          else None)
     return (np.concatenate([o[0] for o in outs]).astype(np.float32),
             np.concatenate([o[1] for o in outs]).astype(np.float16),
-            np.concatenate([o[2] for o in outs]).astype(np.float16))
+            np.concatenate([o[2] for o in outs]).astype(np.float16), s8)

@@ -17,8 +17,8 @@ class StageRunners(Protocol):
     refiner_match: tuple  # per stage (match cube edge, rotation hypotheses (H,3)) or None
     detector_colour: bool  # the detector takes the query's colour map as a third input
 
-    def features(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps."""
+    def features(self, images: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps [, the selector's s8 (`selector_map`)]."""
 
     def detect(self, query_f8: np.ndarray, support_f8: np.ndarray, *colour: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -34,3 +34,9 @@ class StageRunners(Protocol):
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(K,C,H,W), (K,V,C,H,W), (K,n³,2), (K,V,n³,2) [, (K,m³,2), (K,V,H,m³,2) for a stage
         with rotation matching] -> residual (K,6), logits, conf (K,)."""
+
+
+def selector_map(maps: tuple) -> np.ndarray:
+    """The stride-8 map the selector reads from a feature stage's outputs: its own s8 when the
+    model has a retrieval path (a fourth output), else the shared f8."""
+    return maps[3] if len(maps) > 3 else maps[0]
