@@ -15,7 +15,9 @@ the true one, for the detector's highest peak, the peak the selector verifies, a
 the box search.
 Selector: on LM-O queries cropped at the true centre and size (so detection errors do not
 count), how often its first / first three views are the support view nearest to the true
-viewpoint, and the angle between the true viewpoint and the first view's.
+viewpoint, and the angle between the true viewpoint and the first view's; the same for an
+untrained cosine of the selector's input maps and of the frozen trunk's stride-16 map, and
+for the selector's view scores fused with the latter (`--fuse-weight`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from service.cascade.pipeline import (
     stack_grids,
     stage_inputs,
 )
+from service.cascade.prepare import rotated_crops
 from service.datasets.bop import prepare_task
 from service.geometry import (
     CROP_FILL,
@@ -234,14 +237,47 @@ def feature_cosine(query_f8: np.ndarray, support_f8: np.ndarray, radius: float =
     return np.einsum("chw,nrchw->nr", q * disk, sup) / disk.sum()
 
 
+def trunk_maps(model: Cas6D, images: np.ndarray, stride: int = 16, batch: int = 40
+               ) -> np.ndarray:
+    """(B,H,W,3) uint8 crops -> the frozen ImageNet trunk's own map at `stride` (B,C,h,w):
+    features no synthetic training has touched."""
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            out.append(model.features.trunk_taps(_chw(images[i:i + batch]))[stride].numpy())
+    return np.concatenate(out)
+
+
+def _standardised(x: np.ndarray) -> np.ndarray:
+    return (x - x.mean()) / (x.std() + 1e-9)
+
+
+def fused_view_scores(selector_logits: np.ndarray, trunk_cosine: np.ndarray, weight: float
+                      ) -> np.ndarray:
+    """(N,R) selector logits and (N,R) trunk cosines -> (N,) view scores: each view's best
+    logit and best cosine, standardised over the views and added with `weight` on the
+    cosine."""
+    return (_standardised(selector_logits.max(1))
+            + weight * _standardised(trunk_cosine.max(1)))
+
+
 def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
-                    skip: int = 0) -> list[dict]:
+                    skip: int = 0, fuse_weight: float = 1.0) -> list[dict]:
     """On true boxes: how near the query's viewpoint the selector's first view is, and the
-    same for the view whose features are most like the query's (`feature_cosine`)."""
+    same for the view whose features are most like the query's (`feature_cosine`); for a
+    torch model also for the trunk's untrained stride-16 map and for the selector's view
+    scores fused with that map's cosine (`fused_view_scores`)."""
     rows = []
+    trunk = isinstance(model, Cas6D)
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         frame = task.support.frame
-        top1, top3, err, cos_top1, cos_err = [], [], [], [], []
+        hits = {k: [] for k in ("top1", "top3", "err", "cos_top1", "cos_err", "trunk_top1",
+                                "trunk_err", "fused_top1", "fused_top3", "fused_err")}
+        if trunk:
+            rot = rotated_crops(prep.crops, prep.rotations, CROP_SIZE)
+            n, r = rot.shape[:2]
+            sup16 = trunk_maps(model, rot.reshape(n * r, *rot.shape[2:]))
+            sup16 = sup16.reshape(n, r, *sup16.shape[1:])
         for q in task.queries:
             pose = frame.normalise_pose(q.pose)
             det = Detection(project_points(q.K, pose, np.zeros((1, 3)))[0],
@@ -255,17 +291,43 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             cosines = prep.view_dirs @ (g / np.linalg.norm(g))
             angles = np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))
             true = int(np.argmax(cosines))
-            top1.append(views[0] == true)
-            top3.append(true in views)
-            cos_top1.append(by_cosine == true)
-            err.append(float(angles[views[0]]))
-            cos_err.append(float(angles[by_cosine]))
-        rows.append({"object": obj, "n": len(top1), "top1": float(np.mean(top1)),
-                     "top3": float(np.mean(top3)), "median_view_err_deg": float(np.median(err)),
-                     "chance_top1": 1.0 / len(prep.view_dirs),
-                     "cosine_top1": float(np.mean(cos_top1)),
-                     "cosine_median_view_err_deg": float(np.median(cos_err))})
+            hits["top1"].append(views[0] == true)
+            hits["top3"].append(true in views)
+            hits["cos_top1"].append(by_cosine == true)
+            hits["err"].append(float(angles[views[0]]))
+            hits["cos_err"].append(float(angles[by_cosine]))
+            if trunk:
+                q16 = trunk_maps(model, pipe._crop(image, q.K, det.center, det.scale)[None])
+                tcos = feature_cosine(q16[0], sup16)
+                by_trunk = int(np.argmax(tcos.max(1)))
+                fused = np.argsort(-fused_view_scores(selected[0], tcos, fuse_weight))[:3]
+                hits["trunk_top1"].append(by_trunk == true)
+                hits["trunk_err"].append(float(angles[by_trunk]))
+                hits["fused_top1"].append(fused[0] == true)
+                hits["fused_top3"].append(true in fused)
+                hits["fused_err"].append(float(angles[fused[0]]))
+        row = {"object": obj, "n": len(hits["top1"]), "top1": float(np.mean(hits["top1"])),
+               "top3": float(np.mean(hits["top3"])),
+               "median_view_err_deg": float(np.median(hits["err"])),
+               "chance_top1": 1.0 / len(prep.view_dirs),
+               "cosine_top1": float(np.mean(hits["cos_top1"])),
+               "cosine_median_view_err_deg": float(np.median(hits["cos_err"]))}
+        if trunk:
+            row.update({"trunk16_cosine_top1": float(np.mean(hits["trunk_top1"])),
+                        "trunk16_cosine_median_view_err_deg": float(np.median(hits["trunk_err"])),
+                        "fuse_weight": fuse_weight,
+                        "fused_top1": float(np.mean(hits["fused_top1"])),
+                        "fused_top3": float(np.mean(hits["fused_top3"])),
+                        "fused_median_view_err_deg": float(np.median(hits["fused_err"]))})
+        rows.append(row)
     return rows
+
+
+def _fmt(x, percent: bool) -> str:
+    """A table cell: a fraction as a whole percent, or an angle to 0.1; '-' when absent."""
+    if x is None:
+        return "-"
+    return f"{100 * x:.0f}" if percent else f"{x:.1f}"
 
 
 def _print_table(head: list[str], rows: list[list], first: bool = False) -> None:
@@ -302,6 +364,9 @@ def main(argv=None) -> None:
                     help="SynthConfig overrides of those objects' scenes, e.g. "
                          "'detector_session_bg=1' (queries against the support capture's "
                          "own background photos)")
+    ap.add_argument("--fuse-weight", type=float, default=1.0,
+                    help="weight of the trunk's stride-16 cosine in the selector table's "
+                         "fused view scores (`fused_view_scores`)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -333,12 +398,18 @@ def main(argv=None) -> None:
                  [[r["object"], r["side"], r["n"], f"{100 * r['peak_within_1_cell']:.0f}",
                    f"{r['median_size_ratio_at_true_cell']:.2f}"] for r in det])
     sel = [] if args.skip_selector else selector_report(
-        model, args.lmo, objects, args.shots, args.limit, args.skip)
+        model, args.lmo, objects, args.shots, args.limit, args.skip, args.fuse_weight)
     _print_table(["object", "n", "selector top-1 %", "top-3 %", "median view error (deg)",
-                  "feature cosine top-1 %", "its median view error (deg)"],
+                  "feature cosine top-1 %", "its median view error (deg)",
+                  "trunk-16 cosine top-1 %", "its median view error (deg)",
+                  "fused top-1 %", "fused top-3 %", "fused median view error (deg)"],
                  [[r["object"], r["n"], f"{100 * r['top1']:.0f}", f"{100 * r['top3']:.0f}",
                    f"{r['median_view_err_deg']:.1f}", f"{100 * r['cosine_top1']:.0f}",
-                   f"{r['cosine_median_view_err_deg']:.1f}"] for r in sel])
+                   f"{r['cosine_median_view_err_deg']:.1f}",
+                   *(_fmt(r.get(k), p) for k, p in (
+                       ("trunk16_cosine_top1", True), ("trunk16_cosine_median_view_err_deg", False),
+                       ("fused_top1", True), ("fused_top3", True),
+                       ("fused_median_view_err_deg", False)))] for r in sel])
     frame = [] if args.skip_framing else framing_report(
         model, args.lmo, objects, args.shots, args.limit, args.skip)
     if args.synthetic_framing:

@@ -87,3 +87,18 @@ def test_feature_cosine_by_hand():
     outside = np.hypot((yy - 3.5) / 4, (xx - 3.5) / 4) > 0.8
     other = np.where(outside, rng.normal(size=(4, 8, 8)), q)
     assert feature_cosine(q, other[None, None])[0, 0] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_fused_view_scores_by_hand():
+    """`diagnose.fused_view_scores`: each view's best logit and best trunk cosine, standardised
+    over the views, summed with the weight on the cosine."""
+    from model_export.diagnose import fused_view_scores
+
+    logits = np.array([[0.0, 2.0], [1.0, 1.0], [4.0, -1.0]])  # best per view: 2, 1, 4
+    cosine = np.array([[0.1, 0.9], [0.5, 0.2], [0.3, 0.3]])  # best per view: 0.9, 0.5, 0.3
+    z = lambda x: (x - x.mean()) / x.std()  # noqa: E731
+    want = z(np.array([2.0, 1.0, 4.0])) + 0.5 * z(np.array([0.9, 0.5, 0.3]))
+    got = fused_view_scores(logits, cosine, 0.5)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert int(np.argmax(fused_view_scores(logits, cosine, 0.0))) == 2  # the selector alone
+    assert int(np.argmax(fused_view_scores(logits, cosine, 10.0))) == 0  # the cosine decides
