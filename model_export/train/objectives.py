@@ -81,7 +81,7 @@ def _support_f8(model: Cas6D, sup: np.ndarray, selector: bool = False) -> torch.
     feats = model.features
     if selector and feats.ret is not None:
         if not any(p.requires_grad for p in feats.ret.parameters()):
-            return _cached(model, "s8", flat, lambda x: feats(x)[3])
+            return _cached(model, "s8", flat, lambda x: feats.retrieval_map(feats.trunk_taps(x)))
         return feats.retrieval_map(_cached(model, "taps", flat, feats.trunk_taps))
     if any(p.requires_grad for p in feats.fpn_parameters()):
         return feats(_chw(flat))[0]
