@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
@@ -39,6 +39,8 @@ from service.cascade.pipeline import (
     stage_inputs,
 )
 from service.cascade.prepare import rotated_crops
+from service.cascade.retrieval import feature_cosine, fused_view_scores
+from service.cascade.runners import selector_map
 from service.datasets.bop import prepare_task
 from service.geometry import (
     CROP_FILL,
@@ -160,8 +162,8 @@ def _framing_errors(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarra
     """Append (centre error / diameter, |log2 size error|) of the highest peak, the checked
     peak and the searched box of one query to `errs`."""
     dets = pipe.detect(prep, image, pipe.cfg.detect_peaks)
-    checked, (logits, _) = pipe.verify(prep, image, K, dets)
-    searched = pipe.search_box(prep, image, K, checked, logits)
+    checked, selected = pipe.verify(prep, image, K, dets)
+    searched = pipe.search_box(prep, image, K, checked, selected.view_score)
     for name, d in zip(("peak", "verified", "searched"), (dets[0], checked, searched),
                        strict=True):
         errs.setdefault(name, []).append((
@@ -224,19 +226,6 @@ def synthetic_framing_report(model, groups: int, per_group: int, seed: int = 999
     return _framing_rows("synthetic", errs)
 
 
-def feature_cosine(query_f8: np.ndarray, support_f8: np.ndarray, radius: float = 0.8
-                   ) -> np.ndarray:
-    """(C,h,w) query and (N,R,C,h,w) support maps -> (N,R) mean cosine of the feature vectors
-    cell by cell, over the cells within `radius` of the crop centre (in half-widths): the
-    untrained baseline a selector on these features should beat."""
-    h, w = query_f8.shape[1:]
-    yy, xx = np.mgrid[0:h, 0:w]
-    disk = np.hypot((yy - (h - 1) / 2) / (h / 2), (xx - (w - 1) / 2) / (w / 2)) <= radius
-    q = query_f8 / (np.linalg.norm(query_f8, axis=0, keepdims=True) + 1e-6)
-    sup = support_f8 / (np.linalg.norm(support_f8, axis=2, keepdims=True) + 1e-6)
-    return np.einsum("chw,nrchw->nr", q * disk, sup) / disk.sum()
-
-
 def trunk_maps(model: Cas6D, images: np.ndarray, stride: int = 16, batch: int = 40
                ) -> np.ndarray:
     """(B,H,W,3) uint8 crops -> the frozen ImageNet trunk's own map at `stride` (B,C,h,w):
@@ -248,19 +237,6 @@ def trunk_maps(model: Cas6D, images: np.ndarray, stride: int = 16, batch: int = 
     return np.concatenate(out)
 
 
-def _standardised(x: np.ndarray) -> np.ndarray:
-    return (x - x.mean()) / (x.std() + 1e-9)
-
-
-def fused_view_scores(selector_logits: np.ndarray, trunk_cosine: np.ndarray, weight: float
-                      ) -> np.ndarray:
-    """(N,R) selector logits and (N,R) trunk cosines -> (N,) view scores: each view's best
-    logit and best cosine, standardised over the views and added with `weight` on the
-    cosine."""
-    return (_standardised(selector_logits.max(1))
-            + weight * _standardised(trunk_cosine.max(1)))
-
-
 def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
                     skip: int = 0, fuse_weight: float = 1.0) -> list[dict]:
     """On true boxes: how near the query's viewpoint the selector's first view is, and the
@@ -270,6 +246,7 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
     rows = []
     trunk = isinstance(model, Cas6D)
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
+        pipe = CascadePipeline(pipe.runners, replace(pipe.cfg, trunk_weight=0.0))  # alone
         frame = task.support.frame
         hits = {k: [] for k in ("top1", "top3", "err", "cos_top1", "cos_err", "trunk_top1",
                                 "trunk_err", "fused_top1", "fused_top3", "fused_err")}
@@ -283,10 +260,11 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
             det = Detection(project_points(q.K, pose, np.zeros((1, 3)))[0],
                             apparent_scale(q.K, pose), 1.0)
             image = q.read_image()
-            f8 = pipe.crop_features(image, q.K, [(det.center, det.scale)])
-            selected = pipe.selector_logits(prep, f8)
+            maps = pipe.crop_features(image, q.K, [(det.center, det.scale)])
+            selected = pipe.selector_logits(prep, maps)
             views = [c.view for c in pipe.select(prep, image, q.K, det, 3, selected)]
-            by_cosine = int(np.argmax(feature_cosine(f8[0], prep.selector_f8).max(1)))
+            by_cosine = int(np.argmax(feature_cosine(selector_map(maps)[0],
+                                                     prep.selector_f8).max(1)))
             g = camera_centers([pose])[0]
             cosines = prep.view_dirs @ (g / np.linalg.norm(g))
             angles = np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))
@@ -300,7 +278,7 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
                 q16 = trunk_maps(model, pipe._crop(image, q.K, det.center, det.scale)[None])
                 tcos = feature_cosine(q16[0], sup16)
                 by_trunk = int(np.argmax(tcos.max(1)))
-                fused = np.argsort(-fused_view_scores(selected[0], tcos, fuse_weight))[:3]
+                fused = np.argsort(-fused_view_scores(selected.logits, tcos, fuse_weight))[:3]
                 hits["trunk_top1"].append(by_trunk == true)
                 hits["trunk_err"].append(float(angles[by_trunk]))
                 hits["fused_top1"].append(fused[0] == true)

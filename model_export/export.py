@@ -15,6 +15,7 @@ import argparse
 import json
 import subprocess
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -53,7 +54,7 @@ def stage_specs(model: Cas6D) -> dict:
     b = _dim("batch", 1, 512)
     specs = {
         "features": (model.features, (torch.rand(2, 3, 128, 128) * 255,), ["image"],
-                     ["f8", "f4", "f2", *(["s8"] if cfg.feature.retrieval else [])],
+                     list(model.features.output_names),
                      ({0: b, 2: _dim("h32", 1, 128) * 32, 3: _dim("w32", 1, 128) * 32},)),
         "detector": detector_spec(model),
         "selector": (model.selector, (torch.randn(1, c8, 16, 16), torch.randn(1, 16, r, c8, 16, 16),
@@ -75,6 +76,15 @@ def stage_specs(model: Cas6D) -> dict:
                                           ["residual", "logits", "confidence"],
                                           tuple({0: k} for _ in args))
     return specs
+
+
+def with_trunk16(model: Cas6D) -> Cas6D:
+    """The model with the frozen trunk's stride-16 map as the feature stage's last output
+    (`FeatureConfig.trunk16`): no weights change, so any trained checkpoint can take it."""
+    feature = replace(model.cfg.feature, trunk16=True)
+    model.cfg = replace(model.cfg, feature=feature)
+    model.features.cfg = feature
+    return model
 
 
 def export_stage(name, module, args, inputs, outputs, dynamic, out_dir: Path) -> dict:
@@ -144,6 +154,9 @@ def main(argv=None) -> None:
     ap.add_argument("--model-version", default=None)
     ap.add_argument("--provenance", action="append", default=[], metavar="KEY=VALUE",
                     help="extra provenance recorded in the manifest (e.g. warm_start=...)")
+    ap.add_argument("--trunk16", action="store_true",
+                    help="export the frozen trunk's stride-16 map too (feature output t16), "
+                         "which the service fuses with the selector to rank support views")
     ap.add_argument("--ship", default=None, metavar="PT",
                     help="also write a float16 copy of the checkpoint here (the committed torch "
                          "weights) and export from that copy, so torch and ONNX hold equal weights")
@@ -157,6 +170,8 @@ def main(argv=None) -> None:
         path.write_text(json.dumps(manifest, indent=1))
         return
     model, ckpt = Cas6D.load(a.checkpoint)
+    if a.trunk16:
+        model = with_trunk16(model)
     ckpt.setdefault("provenance", {}).update(kv.split("=", 1) for kv in a.provenance)
     if a.ship:
         extra = {k: v for k, v in ckpt.items() if k not in ("config", "state")}

@@ -26,6 +26,7 @@ class TorchRunners:
         self.refiner_sizes = tuple(model.cfg.refiner.volume_sizes)
         self.refiner_match = refiner_matching(asdict(model.cfg.refiner))
         self.detector_colour = bool(model.cfg.detector.colour)
+        self.feature_outputs = model.features.output_names
 
     @torch.inference_mode()
     def features(self, images):

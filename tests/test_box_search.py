@@ -24,7 +24,7 @@ K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
 CENTRE = np.array([331.0, 247.0])  # true object centre, px
 DIAMETER = 100.0  # px
 TRUE_SCALE = DIAMETER / (CROP_FILL * SIZE)
-LOGITS = np.zeros((6, 5))  # the selector's logits on the first crop: any views will do
+VIEW_SCORE = np.zeros(6)  # the selector's view scores on the first crop: any views will do
 
 
 def _disk(shape, centre, diameter) -> np.ndarray:
@@ -40,6 +40,7 @@ class FakeRunners:
     canonical crop's features (every support view and rotation alike)."""
 
     refiner_sizes, refiner_match, detector_colour = (), (), False
+    feature_outputs = ("f8", "f4", "f2")
 
     def __init__(self):
         self.crops = 0
@@ -61,7 +62,7 @@ def scene():
     runners = FakeRunners()
     f8 = runners.features(canonical.transpose(2, 0, 1)[None].astype(np.float32))[0]
     prep = SimpleNamespace(selector_f8=np.broadcast_to(f8[0], (6, 5, *f8.shape[1:])).copy(),
-                           view_dirs=np.tile([0.0, 0.0, 1.0], (6, 1)))
+                           view_dirs=np.tile([0.0, 0.0, 1.0], (6, 1)), rot_t16=np.zeros(0))
     runners.crops = 0
     return runners, prep, _disk((480, 640), CENTRE, DIAMETER)
 
@@ -69,7 +70,7 @@ def scene():
 def test_search_moves_the_box_onto_the_object(scene):
     runners, prep, image = scene
     start = Detection(CENTRE + [6.0, -5.0], TRUE_SCALE * 2.0 ** 0.2, 0.9)
-    found = CascadePipeline(runners).search_box(prep, image, K, start, LOGITS)
+    found = CascadePipeline(runners).search_box(prep, image, K, start, VIEW_SCORE)
     err0 = np.linalg.norm(start.center - CENTRE)
     err = np.linalg.norm(found.center - CENTRE)
     assert err < 0.4 * err0 and err < 3.0
@@ -81,7 +82,7 @@ def test_search_moves_the_box_onto_the_object(scene):
 def test_search_keeps_a_box_that_is_already_right(scene):
     runners, prep, image = scene
     start = Detection(CENTRE.copy(), TRUE_SCALE, 0.5)
-    found = CascadePipeline(runners).search_box(prep, image, K, start, LOGITS)
+    found = CascadePipeline(runners).search_box(prep, image, K, start, VIEW_SCORE)
     np.testing.assert_allclose(found.center, CENTRE)
     assert found.scale == pytest.approx(TRUE_SCALE)
 
@@ -90,7 +91,7 @@ def test_search_off_returns_the_detection(scene):
     runners, prep, image = scene
     start = Detection(CENTRE + 9.0, TRUE_SCALE, 0.5)
     found = CascadePipeline(runners, CascadeConfig(box_search=())).search_box(
-        prep, image, K, start, LOGITS)
+        prep, image, K, start, VIEW_SCORE)
     assert found is start and runners.crops == 0
 
 
@@ -120,8 +121,9 @@ def test_verify_takes_the_peak_the_selector_recognises(scene):
     runners, prep, image = scene
     blob = Detection(np.array([80.0, 400.0]), TRUE_SCALE, 0.95, 3.0)  # empty background
     obj = Detection(CENTRE + 2.0, TRUE_SCALE, 0.7, 0.8)
-    det, (logits, residual) = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
+    det, (logits, residual, score) = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
     assert det is obj and logits.shape == residual.shape == (6, 5)
+    np.testing.assert_array_equal(score, logits.max(1))  # no trunk map: the selector alone
     det, _ = CascadePipeline(runners).verify(prep, image, K, [blob])
     assert det is blob
 

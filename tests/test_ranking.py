@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.cascade import CascadeConfig, CascadePipeline
-from service.cascade.pipeline import Candidate, Detection
+from service.cascade.pipeline import Candidate, Detection, Selection
 from service.cascade.ranking import consensus_order, consensus_scores, pairwise_rotation_deg
 from service.geometry import rotation_angle
 from service.geometry.rotations import axis_angle_to_matrix
@@ -75,7 +75,8 @@ def test_pipeline_puts_the_agreed_pose_first(monkeypatch):
     for rank, first in (("consensus", 4.0), ("initial", 90.0)):
         pipe = CascadePipeline(runners, CascadeConfig(rank=rank))
         monkeypatch.setattr(pipe, "detect", lambda *a: [Detection(np.zeros(2), 1.0, 1.0)])
-        monkeypatch.setattr(pipe, "verify", lambda prep, image, K, dets: (dets[0], (None, None)))
+        monkeypatch.setattr(pipe, "verify",
+                            lambda prep, image, K, dets: (dets[0], Selection(None, None, None)))
         monkeypatch.setattr(pipe, "search_box", lambda prep, image, K, det, lg: det)
         monkeypatch.setattr(pipe, "select", _SelectorOnly([rz(90), rz(0), rz(4), rz(8)],
                                                           [0.4, 0.2, 0.1, 0.0]))

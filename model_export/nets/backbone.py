@@ -7,7 +7,9 @@ design §5); the detector uses the stride-8 map.  With `retrieval` on, a fourth
 output is the selector's own stride-8 map: the same top-down layers as the f8
 path, kept separate so that training them for view retrieval leaves the maps
 the detector and refiner were trained on untouched.  Without it the selector
-reads f8.
+reads f8.  With `trunk16` on, the last output is the trunk's own stride-16 map,
+untouched by any training here, for ranking support views.  The outputs are
+named by `output_names`.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from service.cascade.runners import feature_output_names
 
 from .config import FeatureConfig
 
@@ -89,17 +93,21 @@ class FeatureExtractor(nn.Module):
                 taps[_TAPS[i]] = x
         return taps
 
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return feature_output_names(self.cfg.retrieval, self.cfg.trunk16)
+
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(f8, f4, f2), and the selector's map s8 last when `retrieval` is on."""
+        """(f8, f4, f2), then the selector's map s8 when `retrieval` is on, then the trunk's
+        stride-16 map t16 when `trunk16` is on."""
         with torch.no_grad():
             t = self.trunk_taps(image)
         p16 = self.lat16(t[16]) + _up(self.lat32(t[32]), t[16])
         f8 = self.out8(self.lat8(t[8]) + _up(p16, t[8]))
         f4 = self.out4(self.lat4(t[4]) + _up(self.up8(f8), t[4]))
         f2 = self.out2(self.lat2(t[2]) + _up(self.up4(f4), t[2]))
-        if self.ret is None:
-            return f8, f4, f2
-        return f8, f4, f2, self.ret(t)
+        extra = (self.ret(t),) if self.ret is not None else ()
+        return f8, f4, f2, *extra, *((t[16],) if self.cfg.trunk16 else ())
 
     def retrieval_map(self, taps: dict[int, torch.Tensor]) -> torch.Tensor:
         """The selector's stride-8 map from trunk taps (training caches the frozen taps)."""

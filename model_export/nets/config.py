@@ -22,6 +22,10 @@ class FeatureConfig:
     # trained for view retrieval while the shared FPN that the detector and refiner read stays
     # fixed; older checkpoints load with False (the selector reads the shared f8)
     retrieval: bool = False
+    # a last output: the frozen trunk's own stride-16 map (112 channels), which the service
+    # fuses with the selector to rank support views (`service.cascade.retrieval`); it adds
+    # no weights, so a trained checkpoint can be exported with it (`export --trunk16`)
+    trunk16: bool = False
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
 

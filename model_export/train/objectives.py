@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from service.cascade.config import refiner_matching
 from service.cascade.pipeline import stack_grids, stage_inputs
-from service.cascade.runners import selector_map
+from service.cascade.runners import named_maps, selector_map
 from service.geometry import CROP_SIZE
 from service.geometry.cascade import cube_points, pose_update, stage_camera
 
@@ -126,7 +126,7 @@ def _near(heat: torch.Tensor, k: int, j: int) -> bool:
 def selector_loss(model: Cas6D, b: dict, soft_deg: float | None = None):
     q = _chw(b["query"])
     n, r = b["supports"].shape[1:3]
-    q8 = selector_map(model.features(q))
+    q8 = selector_map(named_maps(model.features.output_names, model.features(q)))
     s8 = _group_features(model, b, (n, r), selector=True)
     logits, residual = model.selector(q8, s8, torch.from_numpy(b["view_dirs"]).float())
     return selector_objective(logits, residual, b, soft_deg)

@@ -36,6 +36,11 @@ class CascadeConfig:
     # selector finds most like the supports (its logits' log-sum-exp over the views kept)
     box_search: tuple[tuple[float, float], ...] = ((0.08, 0.15), (0.04, 0.07))
     box_search_views: int = 4  # views scored in the search: the selector's first ones
+    # weight of the frozen trunk's stride-16 cosine in the views' ranking (`retrieval.py`),
+    # for a model that exports that map (t16); 0: the selector's logits alone.  0.5 of
+    # 0.5 / 1 / 2 had the best top-1 and top-3 on the first 50 LM-O queries per object at 16
+    # and 32 shots (true boxes, `model_export.diagnose --fuse-weight`)
+    trunk_weight: float = 0.5
 
     def __post_init__(self) -> None:
         if self.rank not in RANKS:
@@ -50,6 +55,9 @@ class CascadeConfig:
                                  f"step], both >= 0; got {list(r)!r}")
         if self.detect_peaks < 1:
             raise ValueError(f"option detect_peaks must be >= 1, got {self.detect_peaks!r}")
+        if not (np.isfinite(self.trunk_weight) and self.trunk_weight >= 0):
+            raise ValueError(f"option trunk_weight must be a number >= 0, got "
+                             f"{self.trunk_weight!r}")
         if self.box_search_views < 1:
             raise ValueError(f"option box_search_views must be >= 1, got "
                              f"{self.box_search_views!r}")

@@ -58,6 +58,7 @@ class OnnxRunners:
                                                     providers=["CPUExecutionProvider"])
         self._inputs = {n: [i.name for i in s.get_inputs()] for n, s in self.sessions.items()}
         self.detector_colour = "query_colour" in self._inputs["detector"]
+        self.feature_outputs = tuple(o.name for o in self.sessions["features"].get_outputs())
 
     def _run(self, name: str, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
         feeds = {k: np.ascontiguousarray(a, dtype=np.float32)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -35,7 +36,8 @@ from ..geometry.cascade import (
 from .config import CascadeConfig
 from .prepare import PreparedSupport, to_chw
 from .ranking import consensus_order
-from .runners import StageRunners, selector_map
+from .retrieval import feature_cosine, fused_view_scores
+from .runners import StageRunners, named_maps, selector_map
 
 
 @dataclass
@@ -105,6 +107,14 @@ class Detection:
         return np.concatenate([self.center - half, self.center + half])
 
 
+class Selection(NamedTuple):
+    """The selector's answer for one query crop against the support views."""
+
+    logits: np.ndarray  # (N,R) per view and prepared rotation
+    residual: np.ndarray  # (N,R) in-plane residual angles, radians
+    view_score: np.ndarray  # (N,) ranks the views: the best logit, or fused with the trunk
+
+
 @dataclass
 class Candidate:
     view: int
@@ -113,6 +123,9 @@ class Candidate:
     pose: np.ndarray  # normalised object -> query camera
     stage_poses: list
     confidence: float = float("nan")
+
+
+_SELECTOR_READS = ("f8", "s8", "t16")  # the feature maps `selector_logits` may read
 
 
 def _logsumexp(x: np.ndarray) -> float:
@@ -184,13 +197,13 @@ class CascadePipeline:
         return sorted(found, key=lambda d: -d.logit)
 
     def verify(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-               dets: list[Detection]) -> tuple[Detection, tuple[np.ndarray, np.ndarray]]:
+               dets: list[Detection]) -> tuple[Detection, Selection]:
         """The detection whose crop the selector finds most like the supports (log-sum-exp of
-        its logits plus the peak's logit), and that crop's selector logits and residual
-        angles (N,R).  The detector alone takes the wrong blob for 12-34 % of the LM-O
-        queries; the selector compares the candidate crop with every support view."""
+        its logits plus the peak's logit), and the selector's answer on that crop.  The
+        detector alone takes the wrong blob for 12-34 % of the LM-O queries; the selector
+        compares the candidate crop with every support view."""
         outs = self._crop_logits(prep, image, K, [(d.center, d.scale) for d in dets])
-        i = int(np.argmax([_logsumexp(lg) + d.logit for (lg, _), d in zip(outs, dets,
+        i = int(np.argmax([_logsumexp(o.logits) + d.logit for o, d in zip(outs, dets,
                                                                             strict=True)]))
         return dets[i], outs[i]
 
@@ -198,54 +211,64 @@ class CascadePipeline:
         return ray_crop(K, centre, scale, size=self.cfg.crop_size).warp(image)
 
     def _crop_logits(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, boxes,
-                     views: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Selector (logits, residuals) of the crop of each (centre, scale) box, the crops'
+                     views: np.ndarray | None = None) -> list[Selection]:
+        """The selector's answer on the crop of each (centre, scale) box, the crops'
         features computed in one batch."""
-        f8 = self.crop_features(image, K, boxes)
-        return [self.selector_logits(prep, f8[i:i + 1], views) for i in range(len(boxes))]
+        maps = self.crop_features(image, K, boxes)
+        read = [k for k in _SELECTOR_READS if k in maps]
+        return [self.selector_logits(prep, {k: maps[k][i:i + 1] for k in read}, views)
+                for i in range(len(boxes))]
 
-    def crop_features(self, image: np.ndarray, K: np.ndarray, boxes) -> np.ndarray:
-        """The selector's stride-8 maps (B,C,16,16) of the crops of (centre, scale) boxes,
-        one batch."""
+    def crop_features(self, image: np.ndarray, K: np.ndarray, boxes) -> dict[str, np.ndarray]:
+        """The feature stage's maps, by name, of the crops of (centre, scale) boxes, one
+        batch: the selector reads its stride-8 map and the trunk's t16 when exported."""
         crops = np.stack([self._crop(image, K, c, s) for c, s in boxes])
-        return selector_map(self.runners.features(to_chw(crops)))
+        return named_maps(self.runners.feature_outputs, self.runners.features(to_chw(crops)))
 
     def select(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, det: Detection,
-               top_k: int, selected: tuple[np.ndarray, np.ndarray] | None = None
-               ) -> list[Candidate]:
-        """Top-K candidates from the selector on the detection's crop; `selected` is the
-        selector's (logits, residuals) on that very crop when already computed."""
+               top_k: int, selected: Selection | None = None) -> list[Candidate]:
+        """Top-K candidates, the K best views by `Selection.view_score` on the detection's
+        crop, each at its best rotation; `selected` is the selector's answer on that very
+        crop when already computed."""
         size = self.cfg.crop_size
         if selected is None:
             selected = self._crop_logits(prep, image, K, [(det.center, det.scale)])[0]
-        logits, residual = selected
+        logits, residual, view_score = selected
         best_rot = logits.argmax(1)
-        view_score = logits.max(1)
         out = []
-        for v in np.argsort(-view_score)[:top_k]:
+        for v in np.argsort(-view_score, kind="stable")[:top_k]:
             r = best_rot[v]
             angle = float(prep.rotations[r] + residual[v, r])
             pose = initial_pose(K, det.center, det.scale, prep.crop_pose[v], prep.crop_K[v], angle,
                                 size=size)
-            out.append(Candidate(int(v), angle, float(view_score[v]), pose, [pose]))
+            out.append(Candidate(int(v), angle, float(logits[v, r]), pose, [pose]))
         return out
 
-    def selector_logits(self, prep: PreparedSupport, crop_f8: np.ndarray,
-                        views: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Selector logits and residual angles (N,R) of one query crop's f8 (1,C,16,16)
-        against every support view, or only against `views`."""
+    def selector_logits(self, prep: PreparedSupport, crop: dict[str, np.ndarray],
+                        views: np.ndarray | None = None) -> Selection:
+        """The selector's answer for one query crop (its named feature maps, batch 1)
+        against every support view, or only against `views`.  The views are ranked by the
+        best logit, fused with the frozen trunk's stride-16 cosine (`retrieval.py`) when
+        the model exports that map and `CascadeConfig.trunk_weight` > 0."""
         f8, dirs = prep.selector_f8, prep.view_dirs
+        t16 = prep.rot_t16
         if views is not None:
             f8, dirs = f8[views], dirs[views]
-        logits, residual = self.runners.select(crop_f8, f8[None], dirs[None])
-        return logits[0], residual[0]
+            t16 = t16[views] if t16.size else t16
+        logits, residual = self.runners.select(selector_map(crop), f8[None], dirs[None])
+        logits, residual = logits[0], residual[0]
+        score = logits.max(1)
+        if self.cfg.trunk_weight > 0 and "t16" in crop and t16.size and len(score) > 1:
+            score = fused_view_scores(logits, feature_cosine(crop["t16"][0], t16),
+                                      self.cfg.trunk_weight)
+        return Selection(logits, residual, score)
 
     def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-                   det: Detection, logits: np.ndarray) -> Detection:
+                   det: Detection, view_score: np.ndarray) -> Detection:
         """The detection moved to the nearby centre and scale whose crop the selector finds
         most like the support views (`CascadeConfig.box_search`), or `det` itself when the
-        search is off; `logits` (N,R) are the selector's on the detection's own crop and
-        pick the views scored.  The detector's
+        search is off; `view_score` (N,) is the selector's on the detection's own crop and
+        picks the views scored.  The detector's
         stride-8 peak and scale head leave errors of a few pixels and 10-20 % in size,
         which the initial pose turns into image-plane and depth errors; the selector's
         evidence peaks where the query crop is framed as the support crops are.  Each
@@ -254,14 +277,14 @@ class CascadePipeline:
         rounds = self.cfg.box_search
         if not rounds:
             return det
-        views = np.argsort(-logits.max(1))[: self.cfg.box_search_views]
+        views = np.argsort(-np.asarray(view_score), kind="stable")[: self.cfg.box_search_views]
         centre, scale = np.asarray(det.center, float), float(det.scale)
         for frac, step in rounds:
             diam = scale * CROP_FILL * self.cfg.crop_size
             boxes = [(centre + frac * diam * np.array([dx, dy]), scale * 2.0 ** (ls * step))
                      for ls in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-            evidence = [_logsumexp(lg) for lg, _ in self._crop_logits(prep, image, K, boxes,
-                                                                       views)]
+            evidence = [_logsumexp(o.logits) for o in self._crop_logits(prep, image, K, boxes,
+                                                                         views)]
             centre, scale = boxes[int(np.argmax(evidence))]
         return Detection(centre, scale, det.score, det.logit)
 
@@ -332,7 +355,7 @@ class CascadePipeline:
             det, selected = dets[0], None
             if len(dets) > 1 or self.cfg.box_search:
                 checked, selected = self.verify(prep, image, K, dets)
-                det = self.search_box(prep, image, K, checked, selected[0])
+                det = self.search_box(prep, image, K, checked, selected.view_score)
                 if det is not checked:  # the search moved the box: a new crop to select on
                     selected = None
             timing["box_search"] = _ms(t1)

@@ -7,8 +7,10 @@ selector rotation are computed here once, at all three pyramid levels: the
 detector kernels and the selector read the stride-8 maps (the selector its own
 when the model has a retrieval path), and the refiner
 (with `align="nearest"`) reads the stride-4/2 maps instead of re-running the
-feature network on freshly turned crops per query.  The finer maps are kept in
-float16 (they are 90 % of the bytes; the cast changes features by < 1e-3).
+feature network on freshly turned crops per query.  When the model exports the frozen
+trunk's stride-16 map (t16), it is kept too, for ranking the views (`retrieval.py`).  The
+finer maps and t16 are kept in float16 (the pyramid's are 90 % of the bytes; the cast
+changes features by < 1e-3).
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ from ..geometry import CROP_FILL, ObjectFrame, camera_center, object_crop, sub_c
 from ..geometry.sampling import farthest_point_sampling
 from ..support import SupportSet
 from .config import CascadeConfig
-from .runners import StageRunners
+from .runners import StageRunners, named_maps
 
-FORMAT_VERSION = 4  # 3: colour_lr; 4: rot_s8
+FORMAT_VERSION = 5  # 3: colour_lr; 4: rot_s8; 5: rot_t16
 
 
 @dataclass
@@ -48,6 +50,9 @@ class PreparedSupport:
     # (N, R, C, 16, 16) the selector's own maps of the rotated crops (`runners.selector_map`),
     # or empty when the model has no retrieval path and the selector reads rot_f8
     rot_s8: np.ndarray
+    # (N, R, 112, 8, 8) float16, the frozen trunk's stride-16 maps of the rotated crops, or
+    # empty when the model does not export them (the views are ranked by the selector alone)
+    rot_t16: np.ndarray
 
     @property
     def selector_f8(self) -> np.ndarray:
@@ -139,16 +144,21 @@ def prepare_support(support: SupportSet, runners: StageRunners,
                           support.normalised_poses(), frame.up, size)
     rot_images = rotated_crops(crops, rotations, size)
     n, r = rot_images.shape[:2]
-    f8, f4, f2, s8 = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
+    maps = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
+
+    def per_view(name: str) -> np.ndarray:
+        m = maps.get(name)
+        return m.reshape(n, r, *m.shape[1:]) if m is not None else np.zeros(0, np.float32)
+
     return PreparedSupport(
         center=frame.center, diameter=frame.diameter, up=frame.up,
         order=farthest_point_sampling(crops.view_dirs, n), wide_crops=crops.wide_crops,
         wide_K=crops.wide_K, crop_K=crops.crop_K, crop_pose=crops.crop_pose,
-        view_dirs=crops.view_dirs, rot_f8=f8.reshape(n, r, *f8.shape[1:]), rotations=rotations,
-        rot_f4=f4.reshape(n, r, *f4.shape[1:]), rot_f2=f2.reshape(n, r, *f2.shape[1:]),
+        view_dirs=crops.view_dirs, rot_f8=per_view("f8"), rotations=rotations,
+        rot_f4=per_view("f4"), rot_f2=per_view("f2"),
         colour_lr=colour_model([v.image for v in support.views], [v.K for v in support.views],
                                support.normalised_poses(), neutral=True),
-        rot_s8=s8.reshape(n, r, *s8.shape[1:]) if s8 is not None else np.zeros(0, np.float32),
+        rot_s8=per_view("s8"), rot_t16=per_view("t16"),
     )
 
 
@@ -157,12 +167,15 @@ def to_chw(images: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(images, np.float32).transpose(0, 3, 1, 2))
 
 
-def batched_features(runners: StageRunners, images: np.ndarray, batch: int = 32):
-    """(f8 float32, f4 float16, f2 float16, s8 float32 or None) of many crops, `batch` at a
-    time; s8 is the selector's own map, None when the model has no retrieval path."""
-    outs = [runners.features(to_chw(images[i:i + batch])) for i in range(0, len(images), batch)]
-    s8 = (np.concatenate([o[3] for o in outs]).astype(np.float32) if len(outs[0]) > 3
-          else None)
-    return (np.concatenate([o[0] for o in outs]).astype(np.float32),
-            np.concatenate([o[1] for o in outs]).astype(np.float16),
-            np.concatenate([o[2] for o in outs]).astype(np.float16), s8)
+# kept per object in float32 (the detector kernels and the selector's input) or float16
+_FEATURE_DTYPES = {"f8": np.float32, "s8": np.float32, "f4": np.float16, "f2": np.float16,
+                   "t16": np.float16}
+
+
+def batched_features(runners: StageRunners, images: np.ndarray, batch: int = 32
+                     ) -> dict[str, np.ndarray]:
+    """The feature stage's maps of many crops by name (`runners.feature_output_names`),
+    `batch` crops at a time, each in its kept dtype."""
+    outs = [named_maps(runners.feature_outputs, runners.features(to_chw(images[i:i + batch])))
+            for i in range(0, len(images), batch)]
+    return {k: np.concatenate([o[k] for o in outs]).astype(_FEATURE_DTYPES[k]) for k in outs[0]}

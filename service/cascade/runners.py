@@ -16,9 +16,11 @@ class StageRunners(Protocol):
     refiner_sizes: tuple[int, ...]  # volume edge per stage
     refiner_match: tuple  # per stage (match cube edge, rotation hypotheses (H,3)) or None
     detector_colour: bool  # the detector takes the query's colour map as a third input
+    feature_outputs: tuple[str, ...]  # names of `features`' outputs (`feature_output_names`)
 
     def features(self, images: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps [, the selector's s8 (`selector_map`)]."""
+        """(B,3,H,W) RGB 0..255 -> f8, f4, f2 maps [, the selector's s8] [, the trunk's
+        t16], named by `feature_outputs`."""
 
     def detect(self, query_f8: np.ndarray, support_f8: np.ndarray, *colour: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -36,7 +38,21 @@ class StageRunners(Protocol):
         with rotation matching] -> residual (K,6), logits, conf (K,)."""
 
 
-def selector_map(maps: tuple) -> np.ndarray:
-    """The stride-8 map the selector reads from a feature stage's outputs: its own s8 when the
-    model has a retrieval path (a fourth output), else the shared f8."""
-    return maps[3] if len(maps) > 3 else maps[0]
+def feature_output_names(retrieval: bool, trunk16: bool) -> tuple[str, ...]:
+    """The feature stage's outputs in order: the pyramid f8, f4, f2; s8, the selector's own
+    stride-8 map, when the model has a retrieval path; t16, the frozen ImageNet trunk's
+    stride-16 map, when the model exports it for view retrieval (`retrieval.py`)."""
+    return ("f8", "f4", "f2", *(("s8",) if retrieval else ()), *(("t16",) if trunk16 else ()))
+
+
+def named_maps(names: tuple[str, ...], maps: tuple) -> dict:
+    """A feature stage's outputs by name."""
+    if len(names) != len(maps):
+        raise ValueError(f"the feature stage gave {len(maps)} outputs for names {names}")
+    return dict(zip(names, maps, strict=True))
+
+
+def selector_map(named: dict):
+    """The stride-8 map the selector reads: its own s8 when the model has a retrieval path,
+    else the shared f8."""
+    return named["s8"] if "s8" in named else named["f8"]

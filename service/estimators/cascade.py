@@ -54,6 +54,7 @@ class CascadeEstimator(Estimator):
                              for r in extra.get("box_search", base.box_search)),
             box_search_views=int(extra.get("box_search_views", base.box_search_views)),
             detect_peaks=int(extra.get("detect_peaks", base.detect_peaks)),
+            trunk_weight=float(extra.get("trunk_weight", base.trunk_weight)),
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)

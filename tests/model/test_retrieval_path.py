@@ -109,11 +109,11 @@ def test_exported_retrieval_maps_reach_the_selector(tmp_path):
     pipe = CascadePipeline(onnx_r)
     image = q.read_image()
     centre, scale = np.array([320.0, 240.0]), 1.0
-    crop_s8 = pipe.crop_features(image, q.K, [(centre, scale)])
+    crop_maps = pipe.crop_features(image, q.K, [(centre, scale)])
     crop = pipe._crop(image, q.K, centre, scale)
     maps = torch_r.features(crop.transpose(2, 0, 1)[None].astype(np.float32))
-    assert np.abs(crop_s8 - maps[3]).max() < 1e-3
-    logits, _ = pipe.selector_logits(prep, crop_s8)
+    assert np.abs(crop_maps["s8"] - maps[3]).max() < 1e-3
+    logits = pipe.selector_logits(prep, crop_maps).logits
     want, _ = torch_r.select(maps[3], prep.rot_s8[None], prep.view_dirs[None])
     np.testing.assert_allclose(logits, want[0], atol=1e-3)
     kernels = pipe.detector_kernels(prep)

@@ -66,39 +66,3 @@ def test_the_residual_term_and_the_default_loss():
     loss, stats = selector_objective(logits, residual, b)
     assert float(loss) == pytest.approx(math.log(6.0) + 2.0 * 0.2, rel=1e-5)
     assert stats["res_err_deg"] == pytest.approx(math.degrees(0.2), rel=1e-4)
-
-
-def test_feature_cosine_by_hand():
-    """`diagnose.feature_cosine`, the untrained baseline of the selector table: the mean
-    cell-by-cell cosine over the central disk."""
-    from model_export.diagnose import feature_cosine
-
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(4, 8, 8))
-    sup = rng.normal(size=(3, 2, 4, 8, 8))
-    sup[2, 1] = 3.0 * q  # the same features, scaled: cosine 1 in every cell
-    sup[0, 0] = -q
-    c = feature_cosine(q, sup)
-    assert c.shape == (3, 2)
-    assert c[2, 1] == pytest.approx(1.0, abs=1e-5) and c[0, 0] == pytest.approx(-1.0, abs=1e-5)
-    assert np.unravel_index(np.argmax(c), c.shape) == (2, 1)
-    # only the disk counts: a support equal to the query inside it scores 1 whatever lies outside
-    yy, xx = np.mgrid[0:8, 0:8]
-    outside = np.hypot((yy - 3.5) / 4, (xx - 3.5) / 4) > 0.8
-    other = np.where(outside, rng.normal(size=(4, 8, 8)), q)
-    assert feature_cosine(q, other[None, None])[0, 0] == pytest.approx(1.0, abs=1e-5)
-
-
-def test_fused_view_scores_by_hand():
-    """`diagnose.fused_view_scores`: each view's best logit and best trunk cosine, standardised
-    over the views, summed with the weight on the cosine."""
-    from model_export.diagnose import fused_view_scores
-
-    logits = np.array([[0.0, 2.0], [1.0, 1.0], [4.0, -1.0]])  # best per view: 2, 1, 4
-    cosine = np.array([[0.1, 0.9], [0.5, 0.2], [0.3, 0.3]])  # best per view: 0.9, 0.5, 0.3
-    z = lambda x: (x - x.mean()) / x.std()  # noqa: E731
-    want = z(np.array([2.0, 1.0, 4.0])) + 0.5 * z(np.array([0.9, 0.5, 0.3]))
-    got = fused_view_scores(logits, cosine, 0.5)
-    np.testing.assert_allclose(got, want, atol=1e-6)
-    assert int(np.argmax(fused_view_scores(logits, cosine, 0.0))) == 2  # the selector alone
-    assert int(np.argmax(fused_view_scores(logits, cosine, 10.0))) == 0  # the cosine decides
