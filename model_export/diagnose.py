@@ -238,7 +238,8 @@ def trunk_maps(model: Cas6D, images: np.ndarray, stride: int = 16, batch: int = 
 
 
 def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
-                    skip: int = 0, fuse_weight: float = 1.0) -> list[dict]:
+                    skip: int = 0, fuse_weight: float = CascadeConfig().trunk_weight
+                    ) -> list[dict]:
     """On true boxes: how near the query's viewpoint the selector's first view is, and the
     same for the view whose features are most like the query's (`feature_cosine`); for a
     torch model also for the trunk's untrained stride-16 map and for the selector's view
@@ -342,9 +343,10 @@ def main(argv=None) -> None:
                     help="SynthConfig overrides of those objects' scenes, e.g. "
                          "'detector_session_bg=1' (queries against the support capture's "
                          "own background photos)")
-    ap.add_argument("--fuse-weight", type=float, default=1.0,
+    ap.add_argument("--fuse-weight", type=float, default=CascadeConfig().trunk_weight,
                     help="weight of the trunk's stride-16 cosine in the selector table's "
-                         "fused view scores (`fused_view_scores`)")
+                         "fused view scores (`fused_view_scores`; default: the pipeline's "
+                         "`trunk_weight`)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

@@ -4,7 +4,8 @@ Detector: the heat-map peak must fall within one stride-8 cell of the true objec
 for most queries: on these 30 queries `cpu-4` scores 0 / 100 / 100 % (mean 67 %), and
 `cpu-3`, before the colour input, 0 / 40 / 80 % (mean 40 %), which fails.
 Selector: given the true box, its first three views must hold the support view nearest
-the true viewpoint far more often than chance (3 of 32 views: 9 %).
+the true viewpoint far more often than chance (3 of 32 views: 9 %), alone and fused with
+the frozen trunk's cosine as the pipeline ranks the views.
 Framing: the box search must bring the box the initial poses are built on closer to the
 true size on the can and the hole puncher (the ape's peaks are too often off the object
 for a size to mean anything) without losing its centre.
@@ -24,6 +25,7 @@ from model_export.diagnose import (  # noqa: E402
 )
 from model_export.estimator_torch import DEFAULT_CHECKPOINT  # noqa: E402
 from model_export.nets import Cas6D  # noqa: E402
+from service.cascade import CascadeConfig  # noqa: E402
 from tests.shared_data import LMO  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not LMO.exists(), reason="needs LM-O")]
@@ -53,6 +55,9 @@ def test_selector_ranks_the_nearest_view_high(model):
     print(rows)
     assert all(r["chance_top1"] == 1 / SHOTS for r in rows)
     assert np.mean([r["top3"] for r in rows]) >= SELECT_TOP3, rows
+    # the pipeline's own ranking: fused with the frozen trunk's cosine at the served weight
+    assert all(r["fuse_weight"] == CascadeConfig().trunk_weight for r in rows)
+    assert np.mean([r["fused_top3"] for r in rows]) >= SELECT_TOP3, rows
 
 
 def test_box_search_frames_the_object_better():

@@ -33,6 +33,7 @@ class Recording:
         self.refiner_sizes = inner.refiner_sizes
         self.refiner_match = inner.refiner_match
         self.detector_colour = inner.detector_colour
+        self.feature_outputs = inner.feature_outputs
 
     def __getattr__(self, name):
         fn = getattr(self.inner, name)
