@@ -139,7 +139,7 @@ def summarise_evaluation(rows) -> dict:
     """Evaluation-CLI rows -> the manifest's compact record (per object and shots)."""
     if isinstance(rows, dict):
         return rows
-    keep = ("dataset", "object", "shots", "estimator", "n_queries", "add01", "prj5",
+    keep = ("dataset", "split", "object", "shots", "estimator", "n_queries", "add01", "prj5",
             "det_iou50", "rot_err_median_deg", "proj_median", "ms_per_query")
     return {"command": "python -m service.report (docs/results.md)",
             "rows": [{k: r.get(k) for k in keep} for r in rows]}

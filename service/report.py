@@ -345,7 +345,8 @@ def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
         summary += ["", f"Held out: the same, on every query after the first {args.limit} per "
                     f"object ({', '.join(f'{n[o]}' for o in sorted(n))} queries of objects "
                     f"{', '.join(str(o) for o in sorted(n))} at 32 shots). The settings chosen "
-                    f"on LM-O (the box search's and the ranker's) were picked on the first "
+                    f"on LM-O (the box search's, the ranker's and the trunk weight's) were "
+                    f"picked on the first "
                     f"{args.limit}; these queries played no part:", "",
                     main_table(res["heldout"])]
     if res["ablation"]:
