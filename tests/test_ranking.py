@@ -60,12 +60,14 @@ def test_a_confident_selector_still_wins_against_weak_agreement():
 class _SelectorOnly:
     """Stand-in for the pipeline's learned front end: K fixed candidates with logits."""
 
-    def __init__(self, rotations, logits):
+    def __init__(self, rotations, logits, view_scores=None):
         self.rotations, self.logits = rotations, logits
+        self.view_scores = view_scores or [float("nan")] * len(logits)
 
     def __call__(self, prep, image, K, det, top_k, selected=None):
-        return [Candidate(i, 0.0, lg, np.hstack([r, [[0.0], [0.0], [5.0]]]), [])
-                for i, (r, lg) in enumerate(zip(self.rotations, self.logits, strict=True))]
+        return [Candidate(i, 0.0, lg, np.hstack([r, [[0.0], [0.0], [5.0]]]), [], view_score=vs)
+                for i, (r, lg, vs) in enumerate(zip(self.rotations, self.logits,
+                                                    self.view_scores, strict=True))]
 
 
 def test_pipeline_puts_the_agreed_pose_first(monkeypatch):
@@ -84,6 +86,24 @@ def test_pipeline_puts_the_agreed_pose_first(monkeypatch):
         assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
 
 
+def test_consensus_weights_can_be_the_fused_view_scores(monkeypatch):
+    """consensus_weights="view_score": the agreement weights the candidates by their views'
+    ranking scores instead of the raw logits; a view score far above the others keeps the
+    lone 90° candidate first, as a confident selector would."""
+    runners = SimpleNamespace(refiner_sizes=())
+    for weights, first in (("logits", 4.0), ("view_score", 90.0)):
+        pipe = CascadePipeline(runners, CascadeConfig(consensus_weights=weights))
+        monkeypatch.setattr(pipe, "detect", lambda *a: [Detection(np.zeros(2), 1.0, 1.0)])
+        monkeypatch.setattr(pipe, "verify",
+                            lambda prep, image, K, dets: (dets[0], Selection(None, None, None)))
+        monkeypatch.setattr(pipe, "search_box", lambda prep, image, K, det, lg: det)
+        monkeypatch.setattr(pipe, "select", _SelectorOnly([rz(90), rz(0), rz(4), rz(8)],
+                                                          [0.4, 0.2, 0.1, 0.0],
+                                                          [6.0, 0.0, 0.0, 0.0]))
+        best = pipe.run(None, None, None, stages=0)["candidates"][0].pose
+        assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
+
+
 def test_pipeline_keeps_the_order_of_external_priors():
     poses = np.stack([np.hstack([r, [[0.0], [0.0], [5.0]]])
                       for r in (rz(90), rz(0), rz(4), rz(8))])
@@ -93,6 +113,7 @@ def test_pipeline_keeps_the_order_of_external_priors():
 
 
 @pytest.mark.parametrize("kw", [{"rank": "vote"}, {"consensus_deg": 0.0},
+                                {"consensus_weights": "votes"},
                                 {"consensus_deg": float("nan")}])
 def test_bad_rank_options_are_refused(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
@@ -106,5 +127,8 @@ def test_cascade_estimator_takes_the_rank_options():
 
     support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
     est = build_estimator("cascade", support, EstimatorOptions(
-        extra={"rank": "consensus", "consensus_deg": 20}))
+        extra={"rank": "consensus", "consensus_deg": 20, "consensus_weights": "view_score",
+               "trunk_weight": 1.5}))
     assert est.pipeline.cfg.rank == "consensus" and est.pipeline.cfg.consensus_deg == 20.0
+    assert est.pipeline.cfg.consensus_weights == "view_score"
+    assert est.pipeline.cfg.trunk_weight == 1.5

@@ -31,6 +31,9 @@ class CascadeConfig:
     # cpu-2, K=3 median rotation error 76° against 51° for K=1)
     rank: str = "consensus"
     consensus_deg: float = 30.0
+    # the candidates' weights in the agreement: softmax of the selector's raw logits
+    # ("logits") or of the views' ranking scores, fused with the trunk ("view_score")
+    consensus_weights: str = "logits"
     # box search: rounds of (centre step / object diameter, log2 scale step); each round
     # tries the 3 x 3 centres x 3 scales around the current box and keeps the crop the
     # selector finds most like the supports (its logits' log-sum-exp over the views kept)
@@ -46,6 +49,9 @@ class CascadeConfig:
         if self.rank not in RANKS:
             raise ValueError(f"option rank must be one of {', '.join(map(repr, RANKS))}, "
                              f"got {self.rank!r}")
+        if self.consensus_weights not in ("logits", "view_score"):
+            raise ValueError(f"option consensus_weights must be 'logits' or 'view_score', got "
+                             f"{self.consensus_weights!r}")
         if not (np.isfinite(self.consensus_deg) and self.consensus_deg > 0):
             raise ValueError(f"option consensus_deg must be a positive number of degrees, got "
                              f"{self.consensus_deg!r}")

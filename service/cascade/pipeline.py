@@ -123,6 +123,7 @@ class Candidate:
     pose: np.ndarray  # normalised object -> query camera
     stage_poses: list
     confidence: float = float("nan")
+    view_score: float = float("nan")  # the view's `Selection.view_score`
 
 
 _SELECTOR_READS = ("f8", "s8", "t16")  # the feature maps `selector_logits` may read
@@ -241,7 +242,8 @@ class CascadePipeline:
             angle = float(prep.rotations[r] + residual[v, r])
             pose = initial_pose(K, det.center, det.scale, prep.crop_pose[v], prep.crop_K[v], angle,
                                 size=size)
-            out.append(Candidate(int(v), angle, float(logits[v, r]), pose, [pose]))
+            out.append(Candidate(int(v), angle, float(logits[v, r]), pose, [pose],
+                                 view_score=float(view_score[v])))
         return out
 
     def selector_logits(self, prep: PreparedSupport, crop: dict[str, np.ndarray],
@@ -371,7 +373,9 @@ class CascadePipeline:
         timing["refiner"] = _ms(t2)
         if self.cfg.rank == "consensus":
             order = consensus_order(np.stack([c.pose[:, :3] for c in cands]),
-                                    [c.select_logit for c in cands], self.cfg.consensus_deg)
+                                    [c.view_score if self.cfg.consensus_weights == "view_score"
+                                     else c.select_logit for c in cands],
+                                    self.cfg.consensus_deg)
             cands = [cands[i] for i in order]
         elif stages > 0 and self.cfg.rank == "confidence":
             cands.sort(key=lambda c: -c.confidence)

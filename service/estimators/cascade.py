@@ -50,6 +50,7 @@ class CascadeEstimator(Estimator):
             rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
             rank=extra.get("rank", base.rank),
             consensus_deg=float(extra.get("consensus_deg", base.consensus_deg)),
+            consensus_weights=str(extra.get("consensus_weights", base.consensus_weights)),
             box_search=tuple(tuple(float(v) for v in r)
                              for r in extra.get("box_search", base.box_search)),
             box_search_views=int(extra.get("box_search_views", base.box_search_views)),
