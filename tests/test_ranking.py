@@ -70,18 +70,24 @@ class _SelectorOnly:
                                                     self.view_scores, strict=True))]
 
 
+def _front_end_only(monkeypatch, cfg: CascadeConfig, select) -> CascadePipeline:
+    """A pipeline whose detector, check and search pass one box through and whose selector
+    is `select` (no networks)."""
+    pipe = CascadePipeline(SimpleNamespace(refiner_sizes=()), cfg)
+    monkeypatch.setattr(pipe, "detect", lambda *a: [Detection(np.zeros(2), 1.0, 1.0)])
+    monkeypatch.setattr(pipe, "verify",
+                        lambda prep, image, K, dets: (dets[0], Selection(None, None, None)))
+    monkeypatch.setattr(pipe, "search_box", lambda prep, image, K, det, lg: det)
+    monkeypatch.setattr(pipe, "select", select)
+    return pipe
+
+
 def test_pipeline_puts_the_agreed_pose_first(monkeypatch):
     # the selector liked the lone 90° candidate a little more; the middle of the three that
     # agree (4°) is the mode
-    runners = SimpleNamespace(refiner_sizes=())
     for rank, first in (("consensus", 4.0), ("initial", 90.0)):
-        pipe = CascadePipeline(runners, CascadeConfig(rank=rank))
-        monkeypatch.setattr(pipe, "detect", lambda *a: [Detection(np.zeros(2), 1.0, 1.0)])
-        monkeypatch.setattr(pipe, "verify",
-                            lambda prep, image, K, dets: (dets[0], Selection(None, None, None)))
-        monkeypatch.setattr(pipe, "search_box", lambda prep, image, K, det, lg: det)
-        monkeypatch.setattr(pipe, "select", _SelectorOnly([rz(90), rz(0), rz(4), rz(8)],
-                                                          [0.4, 0.2, 0.1, 0.0]))
+        pipe = _front_end_only(monkeypatch, CascadeConfig(rank=rank),
+                               _SelectorOnly([rz(90), rz(0), rz(4), rz(8)], [0.4, 0.2, 0.1, 0.0]))
         best = pipe.run(None, None, None, stages=0)["candidates"][0].pose
         assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
 
@@ -90,16 +96,10 @@ def test_consensus_weights_can_be_the_fused_view_scores(monkeypatch):
     """consensus_weights="view_score": the agreement weights the candidates by their views'
     ranking scores instead of the raw logits; a view score far above the others keeps the
     lone 90° candidate first, as a confident selector would."""
-    runners = SimpleNamespace(refiner_sizes=())
     for weights, first in (("logits", 4.0), ("view_score", 90.0)):
-        pipe = CascadePipeline(runners, CascadeConfig(consensus_weights=weights))
-        monkeypatch.setattr(pipe, "detect", lambda *a: [Detection(np.zeros(2), 1.0, 1.0)])
-        monkeypatch.setattr(pipe, "verify",
-                            lambda prep, image, K, dets: (dets[0], Selection(None, None, None)))
-        monkeypatch.setattr(pipe, "search_box", lambda prep, image, K, det, lg: det)
-        monkeypatch.setattr(pipe, "select", _SelectorOnly([rz(90), rz(0), rz(4), rz(8)],
-                                                          [0.4, 0.2, 0.1, 0.0],
-                                                          [6.0, 0.0, 0.0, 0.0]))
+        pipe = _front_end_only(monkeypatch, CascadeConfig(consensus_weights=weights),
+                               _SelectorOnly([rz(90), rz(0), rz(4), rz(8)], [0.4, 0.2, 0.1, 0.0],
+                                             [6.0, 0.0, 0.0, 0.0]))
         best = pipe.run(None, None, None, stages=0)["candidates"][0].pose
         assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
 

@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.cascade.retrieval import central_disk, feature_cosine, fused_view_scores
+from service.cascade.retrieval import (
+    central_disk,
+    feature_cosine,
+    fused_view_scores,
+    unit_channels,
+    unit_cosine,
+)
 
 
 def test_feature_cosine_by_hand():
@@ -70,6 +76,7 @@ def _prep(n: int, t16: np.ndarray):
     K = np.array([[200.0, 0, 63.5], [0, 200.0, 63.5], [0, 0, 1]])
     pose = np.hstack([np.eye(3), [[0.0], [0.0], [3.0]]])
     return SimpleNamespace(selector_f8=np.zeros((n, 2, 1, 16, 16), np.float32), rot_t16=t16,
+                           unit_t16=unit_channels(t16, 2) if t16.size else t16,
                            view_dirs=np.tile([0.0, 0.0, 1.0], (n, 1)).astype(np.float32),
                            rotations=np.radians([0.0, 45.0]), crop_pose=np.stack([pose] * n),
                            crop_K=np.stack([K] * n))
@@ -111,6 +118,18 @@ def test_the_pipeline_ranks_views_by_the_fused_score():
     want = fused_view_scores(logits, feature_cosine(crop["t16"][0], t16), 1.0)
     np.testing.assert_allclose(score, want, atol=1e-5)
     assert views == list(np.argsort(-want, kind="stable"))
+    # against a subset of the views (the box search) the score is the selector's alone
+    sub = CascadePipeline(runners, CascadeConfig(trunk_weight=20.0)).selector_logits(
+        prep, crop, np.array([1, 3]))
+    np.testing.assert_array_equal(sub.view_score, sub.logits.max(1))
+    assert sub.view_score.shape == (2,)
+
+
+def test_unit_cosine_is_feature_cosine_of_scaled_maps():
+    rng = np.random.default_rng(2)
+    q, sup = rng.normal(size=(5, 8, 8)), rng.normal(size=(3, 2, 5, 8, 8))
+    np.testing.assert_array_equal(unit_cosine(unit_channels(q, 0), unit_channels(sup, 2)),
+                                  feature_cosine(q, sup))
 
 
 @pytest.mark.parametrize("bad", [-0.5, float("nan")])

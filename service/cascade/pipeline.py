@@ -36,7 +36,7 @@ from ..geometry.cascade import (
 from .config import CascadeConfig
 from .prepare import PreparedSupport, to_chw
 from .ranking import consensus_order
-from .retrieval import feature_cosine, fused_view_scores
+from .retrieval import fused_view_scores, unit_channels, unit_cosine
 from .runners import StageRunners, named_maps, selector_map
 
 
@@ -251,18 +251,19 @@ class CascadePipeline:
         """The selector's answer for one query crop (its named feature maps, batch 1)
         against every support view, or only against `views`.  The views are ranked by the
         best logit, fused with the frozen trunk's stride-16 cosine (`retrieval.py`) when
-        the model exports that map and `CascadeConfig.trunk_weight` > 0."""
+        the model exports that map and `CascadeConfig.trunk_weight` > 0.  Against a subset
+        of `views` (the box search, which reads only the logits) the score is the best
+        logit: fusing there would be work on the hot path that nothing reads."""
         f8, dirs = prep.selector_f8, prep.view_dirs
-        t16 = prep.rot_t16
         if views is not None:
             f8, dirs = f8[views], dirs[views]
-            t16 = t16[views] if t16.size else t16
         logits, residual = self.runners.select(selector_map(crop), f8[None], dirs[None])
         logits, residual = logits[0], residual[0]
         score = logits.max(1)
-        if self.cfg.trunk_weight > 0 and "t16" in crop and t16.size and len(score) > 1:
-            score = fused_view_scores(logits, feature_cosine(crop["t16"][0], t16),
-                                      self.cfg.trunk_weight)
+        if (views is None and self.cfg.trunk_weight > 0 and "t16" in crop
+                and prep.rot_t16.size and len(score) > 1):
+            cosine = unit_cosine(unit_channels(crop["t16"][0], 0), prep.unit_t16)
+            score = fused_view_scores(logits, cosine, self.cfg.trunk_weight)
         return Selection(logits, residual, score)
 
     def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,

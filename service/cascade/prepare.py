@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from ..geometry import CROP_FILL, ObjectFrame, camera_center, object_crop, sub_c
 from ..geometry.sampling import farthest_point_sampling
 from ..support import SupportSet
 from .config import CascadeConfig
+from .retrieval import unit_channels
 from .runners import StageRunners, named_maps
 
 FORMAT_VERSION = 5  # 3: colour_lr; 4: rot_s8; 5: rot_t16
@@ -58,6 +60,12 @@ class PreparedSupport:
     def selector_f8(self) -> np.ndarray:
         """(N, R, C, 16, 16) the maps the selector compares a query crop with."""
         return self.rot_s8 if self.rot_s8.size else self.rot_f8
+
+    @cached_property
+    def unit_t16(self) -> np.ndarray:
+        """rot_t16 with every feature vector scaled to unit length (float32), computed once
+        per object for the view ranking's cosines; empty when rot_t16 is."""
+        return unit_channels(self.rot_t16, 2) if self.rot_t16.size else self.rot_t16
 
     def rot_maps(self, level: int) -> np.ndarray:
         """Pyramid level 0/1/2 (stride 8/4/2) of every (view, rotation)."""

@@ -29,10 +29,16 @@ def unit_channels(maps: np.ndarray, axis: int) -> np.ndarray:
 def feature_cosine(query: np.ndarray, support: np.ndarray, radius: float = 0.8) -> np.ndarray:
     """(C,h,w) query and (N,R,C,h,w) support maps -> (N,R) mean cosine of the feature vectors
     cell by cell over the central disk (`central_disk`)."""
-    h, w = query.shape[1:]
+    return unit_cosine(unit_channels(query, 0), unit_channels(support, 2), radius)
+
+
+def unit_cosine(query_unit: np.ndarray, support_unit: np.ndarray, radius: float = 0.8
+                ) -> np.ndarray:
+    """`feature_cosine` of maps already scaled by `unit_channels`, so that the support side
+    can be scaled once per object instead of once per query crop."""
+    h, w = query_unit.shape[1:]
     disk = central_disk(h, w, radius)
-    q = unit_channels(query, 0) * disk
-    return np.einsum("chw,nrchw->nr", q, unit_channels(support, 2)) / disk.sum()
+    return np.einsum("chw,nrchw->nr", query_unit * disk, support_unit) / disk.sum()
 
 
 def standardised(x: np.ndarray) -> np.ndarray:

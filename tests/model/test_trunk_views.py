@@ -78,7 +78,7 @@ def test_prepared_support_keeps_t16_and_the_pipeline_fuses_it(tmp_path):
     view scores on a query crop are the selector's fused with that crop's trunk cosine."""
     from model_export.runners_torch import TorchRunners
     from service.cascade import CascadeConfig, CascadePipeline, PreparedSupport, prepare_support
-    from service.cascade.retrieval import feature_cosine, fused_view_scores
+    from service.cascade.retrieval import feature_cosine, fused_view_scores, unit_channels
     from service.datasets import bop
 
     runners = TorchRunners(with_trunk16(_model()))
@@ -87,6 +87,7 @@ def test_prepared_support_keeps_t16_and_the_pipeline_fuses_it(tmp_path):
     n, r = prep.rot_f8.shape[:2]
     assert prep.rot_t16.shape == (n, r, 112, 8, 8) and prep.rot_t16.dtype == np.float16
     assert prep.rot_s8.size == 0
+    np.testing.assert_array_equal(prep.unit_t16, unit_channels(prep.rot_t16, 2))
     prep.save(tmp_path / "prep.npz")
     np.testing.assert_array_equal(PreparedSupport.load(tmp_path / "prep.npz").rot_t16,
                                   prep.rot_t16)
