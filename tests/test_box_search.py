@@ -121,9 +121,11 @@ def test_verify_takes_the_peak_the_selector_recognises(scene):
     runners, prep, image = scene
     blob = Detection(np.array([80.0, 400.0]), TRUE_SCALE, 0.95, 3.0)  # empty background
     obj = Detection(CENTRE + 2.0, TRUE_SCALE, 0.7, 0.8)
-    det, (logits, residual, score) = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
-    assert det is obj and logits.shape == residual.shape == (6, 5)
-    np.testing.assert_array_equal(score, logits.max(1))  # no trunk map: the selector alone
+    det, sel = CascadePipeline(runners).verify(prep, image, K, [blob, obj])
+    assert det is obj and sel.logits.shape == sel.residual.shape == (6, 5)
+    # no trunk map: the selector alone
+    np.testing.assert_array_equal(sel.view_score, sel.logits.max(1))
+    assert sel.trunk_cosine is None
     det, _ = CascadePipeline(runners).verify(prep, image, K, [blob])
     assert det is blob
 

@@ -128,7 +128,35 @@ def test_cascade_estimator_takes_the_rank_options():
     support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
     est = build_estimator("cascade", support, EstimatorOptions(
         extra={"rank": "consensus", "consensus_deg": 20, "consensus_weights": "view_score",
-               "trunk_weight": 1.5}))
+               "trunk_weight": 1.5, "evidence_trunk_weight": 12}))
     assert est.pipeline.cfg.rank == "consensus" and est.pipeline.cfg.consensus_deg == 20.0
     assert est.pipeline.cfg.consensus_weights == "view_score"
     assert est.pipeline.cfg.trunk_weight == 1.5
+    assert est.pipeline.cfg.evidence_trunk_weight == 12.0
+
+
+@needs_lmo
+def test_appearance_ranks_the_pose_that_frames_the_support_view_first():
+    """rank="appearance" on the shipped model: a support photo posted as the query, with its
+    own pose among K candidates turned or moved off it.  Cut at the true pose and turned to
+    that view, the query crop is the support crop itself (cosine 1), and it ranks first."""
+    from service.datasets import bop
+    from service.estimators import EstimatorOptions, build_estimator
+    from service.geometry import make_pose
+
+    support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
+    est = build_estimator("cascade", support, EstimatorOptions(extra={"rank": "appearance"}))
+    pipe, prep = est.pipeline, est.prepared
+    j = 3
+    view, true = support.views[j], support.normalised_poses()[j]
+    off = [make_pose(rz(35.0) @ true[:, :3], true[:, 3]),  # turned about the optical axis
+           make_pose(true[:, :3], true[:, 3] + [0.4, 0.0, 0.0]),  # beside the object
+           make_pose(true[:, :3] @ rz(90.0), true[:, 3])]  # the object turned about its z
+    cands = [Candidate(-1, 0.0, 0.0, p, [p]) for p in [*off[:2], true, off[2]]]
+    out = pipe.run(prep, view.image, view.K, stages=0, prior_pose=np.stack(
+        [c.pose for c in cands]))
+    ranked = out["candidates"]
+    assert np.allclose(ranked[0].pose, true)
+    assert ranked[0].appearance == pytest.approx(1.0, abs=0.02)
+    assert max(c.appearance for c in ranked[1:]) < 0.6
+    assert "ranker" in out["timing_ms"]

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..geometry.cascade import rotation_hypotheses
 
-RANKS = ("initial", "confidence", "consensus")
+RANKS = ("initial", "confidence", "consensus", "appearance")
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,9 @@ class CascadeConfig:
     align: str = "nearest"
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128
+    # refiner stages (1-based) whose image-plane offset and scale outputs are not applied:
+    # they turn the pose and keep its position; () applies every output of every stage
+    rotation_only_stages: tuple[int, ...] = ()
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
     # in the order the candidates came in, the selector's score or the initialiser's own
@@ -31,6 +34,10 @@ class CascadeConfig:
     # cpu-2, K=3 median rotation error 76° against 51° for K=1)
     rank: str = "consensus"
     consensus_deg: float = 30.0
+    # rank="appearance": the query cut at each refined pose, turned to the nearest support
+    # views' crops, compared with them by the frozen trunk's cosine (needs t16), over this
+    # many nearest views
+    appearance_views: int = 1
     # the candidates' weights in the agreement: softmax of the selector's raw logits
     # ("logits") or of the views' ranking scores, fused with the trunk ("view_score")
     consensus_weights: str = "logits"
@@ -44,6 +51,10 @@ class CascadeConfig:
     # 0.5 / 1 / 2 had the best top-1 and top-3 on the first 50 LM-O queries per object at 16
     # and 32 shots (true boxes, `model_export.diagnose --fuse-weight`)
     trunk_weight: float = 0.5
+    # weight of the trunk's best cosine (against the views scored) in the evidence by which
+    # the detection check and the box search compare crops (`crop_evidence`); 0: the
+    # selector's logits alone
+    evidence_trunk_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.rank not in RANKS:
@@ -59,11 +70,20 @@ class CascadeConfig:
             if len(r) != 2 or not all(np.isfinite(r)) or min(r) < 0:
                 raise ValueError(f"option box_search: each round is [centre step, log2 scale "
                                  f"step], both >= 0; got {list(r)!r}")
+        if any(int(s) != s or s < 1 for s in self.rotation_only_stages):
+            raise ValueError(f"option rotation_only_stages: stage numbers from 1, got "
+                             f"{list(self.rotation_only_stages)!r}")
+        if self.appearance_views < 1:
+            raise ValueError(f"option appearance_views must be >= 1, got "
+                             f"{self.appearance_views!r}")
         if self.detect_peaks < 1:
             raise ValueError(f"option detect_peaks must be >= 1, got {self.detect_peaks!r}")
         if not (np.isfinite(self.trunk_weight) and self.trunk_weight >= 0):
             raise ValueError(f"option trunk_weight must be a number >= 0, got "
                              f"{self.trunk_weight!r}")
+        if not (np.isfinite(self.evidence_trunk_weight) and self.evidence_trunk_weight >= 0):
+            raise ValueError(f"option evidence_trunk_weight must be a number >= 0, got "
+                             f"{self.evidence_trunk_weight!r}")
         if self.box_search_views < 1:
             raise ValueError(f"option box_search_views must be >= 1, got "
                              f"{self.box_search_views!r}")

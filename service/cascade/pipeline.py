@@ -19,6 +19,7 @@ from ..colour import colour_map
 from ..geometry import (
     CROP_FILL,
     CropWarp,
+    aligned_crop,
     camera_center,
     initial_pose,
     inplane_angle,
@@ -113,6 +114,7 @@ class Selection(NamedTuple):
     logits: np.ndarray  # (N,R) per view and prepared rotation
     residual: np.ndarray  # (N,R) in-plane residual angles, radians
     view_score: np.ndarray  # (N,) ranks the views: the best logit, or fused with the trunk
+    trunk_cosine: np.ndarray | None = None  # (N,R) the trunk map's cosine, when computed
 
 
 @dataclass
@@ -124,6 +126,7 @@ class Candidate:
     stage_poses: list
     confidence: float = float("nan")
     view_score: float = float("nan")  # the view's `Selection.view_score`
+    appearance: float = float("nan")  # `CascadePipeline.appearance`, when computed
 
 
 _SELECTOR_READS = ("f8", "s8", "t16")  # the feature maps `selector_logits` may read
@@ -204,9 +207,19 @@ class CascadePipeline:
         detector alone takes the wrong blob for 12-34 % of the LM-O queries; the selector
         compares the candidate crop with every support view."""
         outs = self._crop_logits(prep, image, K, [(d.center, d.scale) for d in dets])
-        i = int(np.argmax([_logsumexp(o.logits) + d.logit for o, d in zip(outs, dets,
-                                                                            strict=True)]))
+        i = int(np.argmax([self.crop_evidence(o) + d.logit for o, d in zip(outs, dets,
+                                                                             strict=True)]))
         return dets[i], outs[i]
+
+    def crop_evidence(self, sel: Selection) -> float:
+        """How much a query crop looks like the support views, framed as they are: the
+        log-sum-exp of the selector's logits, plus `CascadeConfig.evidence_trunk_weight` x
+        the trunk map's best cell-wise cosine when that was computed.  The check and the
+        box search compare crops of one query by it."""
+        e = _logsumexp(sel.logits)
+        if self.cfg.evidence_trunk_weight > 0 and sel.trunk_cosine is not None:
+            e += self.cfg.evidence_trunk_weight * float(np.max(sel.trunk_cosine))
+        return e
 
     def _crop(self, image: np.ndarray, K: np.ndarray, centre, scale: float) -> np.ndarray:
         return ray_crop(K, centre, scale, size=self.cfg.crop_size).warp(image)
@@ -234,7 +247,7 @@ class CascadePipeline:
         size = self.cfg.crop_size
         if selected is None:
             selected = self._crop_logits(prep, image, K, [(det.center, det.scale)])[0]
-        logits, residual, view_score = selected
+        logits, residual, view_score = selected.logits, selected.residual, selected.view_score
         best_rot = logits.argmax(1)
         out = []
         for v in np.argsort(-view_score, kind="stable")[:top_k]:
@@ -252,19 +265,24 @@ class CascadePipeline:
         against every support view, or only against `views`.  The views are ranked by the
         best logit, fused with the frozen trunk's stride-16 cosine (`retrieval.py`) when
         the model exports that map and `CascadeConfig.trunk_weight` > 0.  Against a subset
-        of `views` (the box search, which reads only the logits) the score is the best
-        logit: fusing there would be work on the hot path that nothing reads."""
+        of `views` (the box search) the score is the best logit, and the trunk's cosine is
+        computed only when `crop_evidence` reads it (`evidence_trunk_weight` > 0): work on
+        the hot path that nothing reads is skipped."""
         f8, dirs = prep.selector_f8, prep.view_dirs
         if views is not None:
             f8, dirs = f8[views], dirs[views]
         logits, residual = self.runners.select(selector_map(crop), f8[None], dirs[None])
         logits, residual = logits[0], residual[0]
         score = logits.max(1)
-        if (views is None and self.cfg.trunk_weight > 0 and "t16" in crop
-                and prep.rot_t16.size and len(score) > 1):
-            cosine = unit_cosine(unit_channels(crop["t16"][0], 0), prep.unit_t16)
-            score = fused_view_scores(logits, cosine, self.cfg.trunk_weight)
-        return Selection(logits, residual, score)
+        fuse = views is None and self.cfg.trunk_weight > 0 and len(score) > 1
+        cosine = None
+        if ("t16" in crop and prep.rot_t16.size
+                and (fuse or self.cfg.evidence_trunk_weight > 0)):
+            support = prep.unit_t16 if views is None else prep.unit_t16[views]
+            cosine = unit_cosine(unit_channels(crop["t16"][0], 0), support)
+            if fuse:
+                score = fused_view_scores(logits, cosine, self.cfg.trunk_weight)
+        return Selection(logits, residual, score, cosine)
 
     def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                    det: Detection, view_score: np.ndarray) -> Detection:
@@ -286,8 +304,8 @@ class CascadePipeline:
             diam = scale * CROP_FILL * self.cfg.crop_size
             boxes = [(centre + frac * diam * np.array([dx, dy]), scale * 2.0 ** (ls * step))
                      for ls in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-            evidence = [_logsumexp(o.logits) for o in self._crop_logits(prep, image, K, boxes,
-                                                                         views)]
+            evidence = [self.crop_evidence(o)
+                        for o in self._crop_logits(prep, image, K, boxes, views)]
             centre, scale = boxes[int(np.argmax(evidence))]
         return Detection(centre, scale, det.score, det.logit)
 
@@ -334,24 +352,58 @@ class CascadePipeline:
             sm = s_maps[s]
             sm = sm.reshape(k, n_sup, *sm.shape[1:])
             residual, _, conf = self.runners.refine(s, q_maps[s], sm, *stack_grids(inputs))
+            if s + 1 in self.cfg.rotation_only_stages:
+                residual = residual * np.array([1, 1, 1, 0, 0, 0], residual.dtype)
             for i, x in enumerate(inputs):
                 poses[i] = x.apply(residual[i])
                 cands[i].pose = q_warps[i].pose_from_crop(poses[i])
                 cands[i].stage_poses.append(cands[i].pose)
                 cands[i].confidence = _sigmoid(float(conf[i]))
 
+    def appearance(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
+                   cands: list[Candidate]) -> None:
+        """Set each candidate's `appearance`: how much the query, cut at the candidate's pose
+        and turned in-plane to the nearest support views' crops (`aligned_crop`), looks like
+        them, as the frozen trunk sees it (the best of the cell-wise cosines of its t16 map
+        with theirs over the `appearance_views` nearest views).  A right pose frames and
+        turns the object as a nearby support view does; a wrong one does not.  Nothing is
+        set when the model does not export t16."""
+        if not (prep.rot_t16.size and "t16" in self.runners.feature_outputs):
+            return
+        size, up, n = self.cfg.crop_size, self._upright(prep), self.cfg.appearance_views
+        crops, near = [], []
+        for c in cands:
+            d = camera_center(c.pose)
+            views = np.argsort(-(prep.view_dirs @ (d / np.linalg.norm(d))), kind="stable")[:n]
+            crops += [aligned_crop(K, c.pose, prep.crop_pose[j][:, :3], size).warp(image)
+                      for j in views]
+            near.append(views)
+        t16 = named_maps(self.runners.feature_outputs,
+                         self.runners.features(to_chw(np.stack(crops))))["t16"]
+        t16 = unit_channels(t16, 1).reshape(len(cands), len(near[0]), *t16.shape[1:])
+        for c, views, maps in zip(cands, near, t16, strict=True):
+            c.appearance = max(float(unit_cosine(m, prep.unit_t16[j, up][None, None])[0, 0])
+                               for m, j in zip(maps, views, strict=True))
+
     # ---- whole query ----
     def run(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, *,
             top_k: int | None = None, stages: int | None = None,
-            prior_pose: np.ndarray | None = None) -> dict:
-        """Returns {'detection', 'candidates' (best first), 'timing_ms'}; poses normalised."""
+            prior_pose: np.ndarray | None = None, box: Detection | None = None) -> dict:
+        """Returns {'detection', 'candidates' (best first), 'timing_ms'}; poses normalised.
+        `box`: the object's centre and scale found by another detector; the selector takes
+        its views on that box's crop (no detection, check or search)."""
         t0 = time.perf_counter()
         timing = {}
         top_k = top_k or self.cfg.top_k
         stages = self.cfg.stages if stages is None else stages
         stages = min(stages, len(self.runners.refiner_sizes))
         det = None
-        if prior_pose is None:
+        if prior_pose is None and box is not None:
+            t1 = time.perf_counter()
+            det = box
+            cands = self.select(prep, image, K, det, top_k)
+            timing["selector"] = _ms(t1)
+        elif prior_pose is None:
             dets = self.detect(prep, image, self.cfg.detect_peaks)
             timing["detector"] = _ms(t0)
             t1 = time.perf_counter()
@@ -380,6 +432,12 @@ class CascadePipeline:
             cands = [cands[i] for i in order]
         elif stages > 0 and self.cfg.rank == "confidence":
             cands.sort(key=lambda c: -c.confidence)
+        elif self.cfg.rank == "appearance":
+            t3 = time.perf_counter()
+            self.appearance(prep, image, K, cands)
+            if all(np.isfinite(c.appearance) for c in cands):
+                cands.sort(key=lambda c: -c.appearance)
+            timing["ranker"] = _ms(t3)
         timing["total"] = _ms(t0)
         return {"detection": det, "candidates": cands, "timing_ms": timing}
 

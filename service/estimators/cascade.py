@@ -17,10 +17,12 @@ import numpy as np
 from ..cascade import CascadeConfig, CascadePipeline, StageRunners, prepare_support
 from ..cascade.manifest import load_manifest
 from ..cascade.onnx_runners import OnnxRunners
+from ..cascade.pipeline import Detection
 from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
 _lock = threading.Lock()
+INITS = ("learned", "template", "template_box")
 
 
 def model_dir() -> Path:
@@ -50,22 +52,30 @@ class CascadeEstimator(Estimator):
             rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
             rank=extra.get("rank", base.rank),
             consensus_deg=float(extra.get("consensus_deg", base.consensus_deg)),
+            rotation_only_stages=tuple(int(v) for v in extra.get(
+                "rotation_only_stages", base.rotation_only_stages)),
+            appearance_views=int(extra.get("appearance_views", base.appearance_views)),
             consensus_weights=str(extra.get("consensus_weights", base.consensus_weights)),
             box_search=tuple(tuple(float(v) for v in r)
                              for r in extra.get("box_search", base.box_search)),
             box_search_views=int(extra.get("box_search_views", base.box_search_views)),
             detect_peaks=int(extra.get("detect_peaks", base.detect_peaks)),
             trunk_weight=float(extra.get("trunk_weight", base.trunk_weight)),
+            evidence_trunk_weight=float(extra.get("evidence_trunk_weight",
+                                                  base.evidence_trunk_weight)),
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
         # init="template": the classical detector + retrieval of `nearest-view` proposes the
-        # K initial poses and the learned refiner takes over (init="learned" is the default)
+        # K initial poses and the learned refiner takes over; init="template_box": only its
+        # box (detection + local search), the learned selector picks the views on it
+        # (init="learned", the default: the learned detector, check and search)
         self.init = extra.get("init", "learned")
-        if self.init not in ("learned", "template"):
-            raise ValueError(f"option init must be 'learned' or 'template', got {self.init!r}")
+        if self.init not in INITS:
+            raise ValueError(f"option init must be one of {', '.join(map(repr, INITS))}, got "
+                             f"{self.init!r}")
         self.initialiser = None
-        if self.init == "template":
+        if self.init != "learned":
             from .nearest_view import NearestViewEstimator
 
             self.initialiser = NearestViewEstimator(support, EstimatorOptions(
@@ -81,8 +91,16 @@ class CascadeEstimator(Estimator):
         frame = self.prepared.frame
         prior = self.options.extra.get("prior_pose")
         prior_n = None if prior is None else frame.normalise_pose(np.asarray(prior, float))
-        init_box, init_ms = None, {}
-        if prior_n is None and self.initialiser is not None:
+        init_box, init_ms, box = None, {}, None
+        if prior_n is None and self.init == "template_box":
+            found = self.initialiser.locate(image, K, init_ms)
+            init_ms = {f"template_{k}": v for k, v in init_ms.items()}
+            if found is None:
+                return PoseEstimate(None, 0.0, timing_ms=init_ms)
+            sims, centre, scale = found  # score: the template's best similarity
+            box = Detection(np.asarray(centre, float), float(scale),
+                            float(np.clip(sims.max(), 0.0, 1.0)))
+        elif prior_n is None and self.initialiser is not None:
             first = self.initialiser.estimate(image, K)
             init_ms = {f"template_{k}": v for k, v in first.timing_ms.items() if k != "total"}
             if first.pose is None:
@@ -92,7 +110,7 @@ class CascadeEstimator(Estimator):
                                 for c in first.candidates])
         out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
                                 top_k=self.options.top_k, stages=self.options.stages,
-                                prior_pose=prior_n)
+                                prior_pose=prior_n, box=box)
         cands = out["candidates"]
         best = cands[0]
         det = out["detection"]

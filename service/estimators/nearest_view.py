@@ -318,16 +318,18 @@ class NearestViewEstimator(Estimator):
 
     # -- public -------------------------------------------------------------------------------
 
-    def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
+    def locate(self, image: np.ndarray, K: np.ndarray, timing: dict[str, float] | None = None):
+        """(similarities (views x angles,), centre px, scale) of the best detection after the
+        local search, or None when nothing was detected; `timing` gets detect / select ms."""
         K = np.asarray(K, float)
         image = np.asarray(image)
-        timing: dict[str, float] = {}
+        timing = {} if timing is None else timing
         t = time.perf_counter()
         gray = _gray(image)
         cands = self._detect(image, gray, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
         if not cands:
-            return PoseEstimate(None, 0.0, timing_ms=timing)
+            return None
 
         t = time.perf_counter()
         best = None
@@ -341,6 +343,15 @@ class NearestViewEstimator(Estimator):
             _, sims, centre, scale = self._local_search(image, K, centre, scale, step_frac,
                                                         step_log2)
         timing["select"] = (time.perf_counter() - t) * 1000.0
+        return sims, centre, scale
+
+    def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
+        K = np.asarray(K, float)
+        timing: dict[str, float] = {}
+        found = self.locate(image, K, timing)
+        if found is None:
+            return PoseEstimate(None, 0.0, timing_ms=timing)
+        sims, centre, scale = found
 
         t = time.perf_counter()
         n_ang = len(self.angles)

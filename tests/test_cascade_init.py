@@ -1,0 +1,104 @@
+"""Where the cascade's initial poses come from (`init`): the learned front end, the
+classical `nearest-view` candidates, or `nearest-view`'s box with the learned selector's
+views, on a real LM-O query and the shipped model."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from service.geometry import project_points
+from tests.shared_data import LMO, needs_lmo
+
+pytestmark = needs_lmo
+
+
+@pytest.fixture(scope="module")
+def lmo_query():
+    from service.datasets import bop
+
+    task = bop.prepare_task(LMO, 2, 5, 16, limit=1)
+    q = task.queries[0]
+    image = cv2.cvtColor(cv2.imread(str(q.image_path)), cv2.COLOR_BGR2RGB)
+    return task.support, image, np.asarray(q.K, float)
+
+
+def _build(support, **extra):
+    from service.estimators import EstimatorOptions, build_estimator
+
+    return build_estimator("cascade", support, EstimatorOptions(top_k=3, stages=0, extra=extra))
+
+
+def test_template_init_starts_from_the_nearest_view_candidates(lmo_query):
+    """init="template", no refiner stage: the answer is `nearest-view`'s K candidates, in
+    the initialiser's order."""
+    support, image, K = lmo_query
+    est = _build(support, init="template")
+    want = est.initialiser.estimate(image, K)
+    got = est.estimate(image, K)
+    assert len(got.candidates) == len(want.candidates) == 3
+    for g, w in zip(got.candidates, want.candidates, strict=True):
+        np.testing.assert_allclose(g.pose, w.pose, atol=1e-9)
+    np.testing.assert_array_equal(got.box, want.box)
+
+
+def test_template_box_init_takes_the_views_on_the_nearest_view_box(lmo_query):
+    """init="template_box": `nearest-view`'s located centre and scale, then the learned
+    selector's K views on that crop.  Every initial pose puts the object centre on the
+    located centre (`initial_pose` keeps the box centre), and the box reported is that box;
+    the views are the selector's K best on that very crop."""
+    from service.cascade.pipeline import Detection
+
+    support, image, K = lmo_query
+    est = _build(support, init="template_box")
+    sims, centre, scale = est.initialiser.locate(image, K)
+    out = est.estimate(image, K)
+    frame = est.prepared.frame
+    for c in out.candidates:
+        uv = project_points(K, frame.normalise_pose(c.pose), np.zeros((1, 3)))[0]
+        np.testing.assert_allclose(uv, centre, atol=1e-6)
+    det = Detection(np.asarray(centre, float), float(scale), 1.0)
+    np.testing.assert_allclose(out.box, det.box(est.pipeline.cfg.crop_size), atol=1e-9)
+    sel = est.pipeline.select(est.prepared, image, K, det, 3)
+    # the same K views (the agreement may then reorder them)
+    assert sorted(c.view_index for c in out.candidates) == sorted(c.view for c in sel)
+    assert "template_detect" in out.timing_ms and "detector" not in out.timing_ms
+    assert 0.0 <= out.score <= 1.0
+
+
+def test_unknown_init_is_refused(lmo_query):
+    with pytest.raises(ValueError, match="option init must be one of"):
+        _build(lmo_query[0], init="classical")
+
+
+def test_rotation_only_stage_turns_the_pose_and_keeps_its_position(lmo_query):
+    """rotation_only_stages=[1]: stage 1's offset and scale outputs are not applied.  From
+    the same starts, its rotations are those of the full stage 1 and its translations are
+    the starts' own."""
+    from service.cascade import CascadeConfig, CascadePipeline
+    from service.geometry import rotation_angle
+
+    support, image, K = lmo_query
+    est = _build(support, init="template")
+    first = est.initialiser.estimate(image, K)
+    frame = est.prepared.frame
+    starts = np.stack([frame.normalise_pose(c.pose) for c in first.candidates])
+    runs = {}
+    for only in ((), (1,)):
+        pipe = CascadePipeline(est.runners, CascadeConfig(rotation_only_stages=only,
+                                                          rank="initial"))
+        runs[only] = pipe.run(est.prepared, image, K, stages=1, prior_pose=starts)["candidates"]
+    for full, turned, start in zip(runs[()], runs[(1,)], starts, strict=True):
+        np.testing.assert_allclose(turned.pose[:, 3], start[:, 3], atol=1e-9)
+        np.testing.assert_allclose(turned.pose[:, :3], full.pose[:, :3], atol=1e-9)
+        assert np.linalg.norm(full.pose[:, 3] - start[:, 3]) > 1e-4  # the full stage moves it
+    assert max(rotation_angle(t.pose[:, :3], s[:, :3]) for t, s in zip(runs[(1,)], starts,
+                                                                       strict=True)) > 1e-3
+
+
+def test_bad_rotation_only_stages_are_refused():
+    from service.cascade import CascadeConfig
+
+    with pytest.raises(ValueError, match="option rotation_only_stages"):
+        CascadeConfig(rotation_only_stages=(0,))
