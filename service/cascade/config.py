@@ -25,13 +25,17 @@ class CascadeConfig:
     rotations_deg: tuple[float, ...] = (-90.0, -45.0, 0.0, 45.0, 90.0)
     crop_size: int = 128
     # refiner stages (1-based) whose image-plane offset and scale outputs are not applied:
-    # they turn the pose and keep its position; () applies every output of every stage
+    # they turn the pose and keep its position; () applies every output of every stage.
+    # [1] from the template poses (init="template") scored better on three of the four
+    # held-out LM-O figures (README, "Stage 1 from the template poses")
     rotation_only_stages: tuple[int, ...] = ()
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
     # in the order the candidates came in, the selector's score or the initialiser's own
-    # ranking ("initial"), or by the refiner's confidence ("confidence"; ranks worse: LM-O,
-    # cpu-2, K=3 median rotation error 76° against 51° for K=1)
+    # ranking ("initial"), by the refiner's confidence ("confidence"; ranks worse: LM-O,
+    # cpu-2, K=3 median rotation error 76° against 51° for K=1), or by the trunk's cosine of
+    # the query cut at each refined pose with the nearest support crops ("appearance";
+    # behind agreement on the first 50 LM-O queries per object)
     rank: str = "consensus"
     consensus_deg: float = 30.0
     # rank="appearance": the query cut at each refined pose, turned to the nearest support

@@ -1,5 +1,6 @@
 """Query path: detector peaks -> checked and framed by the selector -> selector top-K ->
-K candidates through the refiner stages -> best.
+K candidates through the refiner stages -> best.  An external box (another detector's)
+or K external poses (an initialiser's, a tracker's) can stand in for the front end.
 
 All geometry comes from `service.geometry`; the networks are reached only
 through `StageRunners`, so this file is the single orchestration for the
