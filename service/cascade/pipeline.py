@@ -323,8 +323,7 @@ class CascadePipeline:
         exact = self.cfg.align == "exact"
         s_Ks, s_poses, s_imgs, s_idx = [], [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
-            cdir = camera_center(c.pose)
-            near = np.argsort(-(prep.view_dirs @ (cdir / np.linalg.norm(cdir))))[:n_sup]
+            near = nearest_views(prep, c.pose, n_sup)
             vk, pk = [], []
             for j in near:
                 angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
@@ -374,8 +373,7 @@ class CascadePipeline:
         size, up, n = self.cfg.crop_size, self._upright(prep), self.cfg.appearance_views
         crops, near = [], []
         for c in cands:
-            d = camera_center(c.pose)
-            views = np.argsort(-(prep.view_dirs @ (d / np.linalg.norm(d))), kind="stable")[:n]
+            views = nearest_views(prep, c.pose, n)
             crops += [aligned_crop(K, c.pose, prep.crop_pose[j][:, :3], size).warp(image)
                       for j in views]
             near.append(views)
@@ -445,6 +443,13 @@ class CascadePipeline:
     @staticmethod
     def _upright(prep: PreparedSupport) -> int:
         return int(np.argmin(np.abs(prep.rotations)))
+
+
+def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int) -> np.ndarray:
+    """The `n` support views whose viewing directions are nearest the camera's of a
+    normalised pose, nearest first (the refiner's supports, the appearance's references)."""
+    d = camera_center(pose)
+    return np.argsort(-(prep.view_dirs @ (d / np.linalg.norm(d))))[:n]
 
 
 def _ms(t: float) -> float:
