@@ -13,6 +13,9 @@ true centre, and the predicted object size at the true cell over the true size.
 Framing: on LM-O queries, the box the initial poses are built on (centre and size) against
 the true one, for the detector's highest peak, the peak the selector verifies, and after
 the box search.
+Translation: on LM-O queries, the true pose and the true pose moved in depth or sideways,
+chained through the stages: how far each stage moves it back, and how far it drifts from
+the truth.
 Selector: on LM-O queries cropped at the true centre and size (so detection errors do not
 count), how often its first / first three views are the support view nearest to the true
 viewpoint, and the angle between the true viewpoint and the first view's; the same for an
@@ -302,6 +305,56 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
     return rows
 
 
+TRANSLATION_STARTS = (("true", 0.0, 0.0), ("depth -0.15", -0.15, 0.0),
+                      ("depth +0.15", 0.15, 0.0), ("x -0.2", 0.0, -0.2), ("x +0.2", 0.0, 0.2))
+
+
+def translation_response(model, root: str, objects, shots: int, limit: int,
+                         skip: int = 0) -> list[dict]:
+    """The refiner's translation outputs on LM-O: the true pose, and the true pose moved in
+    depth (log2 ±0.15, along the ray, so the centre projects where it did) or sideways
+    (±0.2 object radii along the camera's x), each chained through every stage.  Per start
+    and stage: the median depth change (log2) and sideways change (radii) from the start,
+    and for a moved start the share moved back with the right sign and the median
+    correction over the move (1 = undone).  From the true pose any change is drift.
+    `model` is a `Cas6D` or a set of runners (e.g. the shipped onnxruntime sessions)."""
+    from service.cascade.pipeline import Candidate
+
+    rows = []
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
+        frame = task.support.frame
+        stages = len(pipe.runners.refiner_sizes)
+        moves = {name: [] for name, _, _ in TRANSLATION_STARTS}  # (stage, depth, x) changes
+        for q in task.queries:
+            truth = frame.normalise_pose(q.pose)
+            starts = []
+            for _, ds, dx in TRANSLATION_STARTS:
+                p = truth.copy()
+                p[:, 3] *= 2.0 ** ds
+                p[0, 3] += dx
+                starts.append(p)
+            cands = [Candidate(-1, 0.0, float("nan"), p, [p]) for p in starts]
+            pipe.refine(prep, q.read_image(), q.K, cands, stages)
+            for (name, _, _), c, p in zip(TRANSLATION_STARTS, cands, starts, strict=True):
+                moves[name].append([(np.log2(np.linalg.norm(s[:, 3]) / np.linalg.norm(p[:, 3])),
+                                     (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3])
+                                    for s in c.stage_poses[1:]])
+        for name, ds, dx in TRANSLATION_STARTS:
+            m = np.asarray(moves[name])  # (queries, stages, 2)
+            moved, comp = (ds, 0) if ds else (dx, 1)
+            for s in range(stages):
+                row = {"object": obj, "start": name, "stage": s + 1, "n": len(m),
+                       "median_depth_change_log2": float(np.median(m[:, s, 0])),
+                       "median_x_change_radii": float(np.median(m[:, s, 1])),
+                       "right_sign": None, "gain": None}
+                if moved:
+                    back = m[:, s, comp] * -np.sign(moved)
+                    row["right_sign"] = float(np.mean(back > 0))
+                    row["gain"] = float(np.median(back) / abs(moved))
+                rows.append(row)
+    return rows
+
+
 def _fmt(x, percent: bool) -> str:
     """A table cell: a fraction as a whole percent, or an angle to 0.1; '-' when absent."""
     if x is None:
@@ -336,6 +389,8 @@ def main(argv=None) -> None:
     ap.add_argument("--skip-detector", action="store_true")
     ap.add_argument("--skip-selector", action="store_true")
     ap.add_argument("--skip-framing", action="store_true")
+    ap.add_argument("--skip-translation", action="store_true",
+                    help="skip the refiner's translation response on LM-O")
     ap.add_argument("--synthetic-framing", type=int, default=0, metavar="GROUPS",
                     help="also the framing table on this many held-out synthetic objects "
                          "(8 queries each)")
@@ -347,6 +402,10 @@ def main(argv=None) -> None:
                     help="weight of the trunk's stride-16 cosine in the selector table's "
                          "fused view scores (`fused_view_scores`; default: the pipeline's "
                          "`trunk_weight`)")
+    ap.add_argument("--onnx", default=None, metavar="MODEL_DIR",
+                    help="run the framing and translation tables on the onnxruntime sessions "
+                         "of an export (e.g. service/models) instead of the checkpoint in "
+                         "PyTorch eager: the same weights, faster")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -390,8 +449,14 @@ def main(argv=None) -> None:
                        ("trunk16_cosine_top1", True), ("trunk16_cosine_median_view_err_deg", False),
                        ("fused_top1", True), ("fused_top3", True),
                        ("fused_median_view_err_deg", False)))] for r in sel])
+    lmo_model = model
+    if args.onnx:
+        from service.cascade.manifest import load_manifest
+        from service.cascade.onnx_runners import OnnxRunners
+
+        lmo_model = OnnxRunners(load_manifest(args.onnx), threads=args.threads)
     frame = [] if args.skip_framing else framing_report(
-        model, args.lmo, objects, args.shots, args.limit, args.skip)
+        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip)
     if args.synthetic_framing:
         frame += synthetic_framing_report(model, args.synthetic_framing, 8,
                                           synth=parse_synth(args.synth_framing))
@@ -400,12 +465,20 @@ def main(argv=None) -> None:
                  [[r["object"], r["box"], r["n"], f"{100 * r['centre_within_0.1d']:.0f}",
                    f"{r['median_centre_err_d']:.3f}", f"{r['median_abs_log2_size_err']:.3f}"]
                   for r in frame])
+    trans = [] if args.skip_translation else translation_response(
+        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip)
+    _print_table(["object", "start", "stage", "n", "median depth change (log2)",
+                  "median x change (radii)", "right sign %", "median correction / move"],
+                 [[r["object"], r["start"], r["stage"], r["n"],
+                   f"{r['median_depth_change_log2']:+.3f}", f"{r['median_x_change_radii']:+.3f}",
+                   _fmt(r["right_sign"], True),
+                   "-" if r["gain"] is None else f"{r['gain']:.2f}"] for r in trans])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
-                       "detector": det, "selector": sel, "framing": frame}, f,
-                      indent=1)
+                       "detector": det, "selector": sel, "framing": frame,
+                       "translation": trans}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -72,6 +72,8 @@ def stage_specs(model: Cas6D) -> dict:
         names = ["query_map", "support_maps", "query_grid", "support_grid"]
         if stage.matching:
             names += ["match_query_grid", "match_support_grid"]
+        if stage.match_translation:
+            names += ["shift_query_grid", "shift_support_grid"]
         specs[f"refiner_stage{s + 1}"] = (stage, tuple(args), names,
                                           ["residual", "logits", "confidence"],
                                           tuple({0: k} for _ in args))

@@ -45,11 +45,14 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "shipped-k1": ("shipped", 1, {}),
     "shipped-rank-initial": ("shipped", 3, {"rank": "initial"}),  # best of K unranked
     "fast": ("shipped", 1, {"detect_max_sides": [256], "box_search": []}),
+    # nearest-view's detection and retrieval, then the learned refiner, stage 1 turning only
+    "hybrid": ("shipped", 3, {"init": "template", "rotation_only_stages": [1]}),
     "shipped-spinning": ("shipped", 3, {"spinning": True}),
     "shipped-arena": ("shipped", 3, {"arena": True}),
     "paper-arena": ("paper", 3, {"arena": True}),
 }
-STAGES = ("detector", "box_search", "selector", "refiner", "total")
+# "initialiser": an init="template" profile's nearest-view phases (its template_* timings)
+STAGES = ("initialiser", "detector", "box_search", "selector", "refiner", "total")
 
 
 def _queries(root: Path, obj: int, shots: int, n: int):
@@ -76,6 +79,7 @@ def time_estimator(name: str, support, queries, k: int, extra: dict, warmup: int
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
     for img, K in queries[warmup:]:
         t = est.estimate(img, K).timing_ms
+        t["initialiser"] = sum(v for key, v in t.items() if key.startswith("template_"))
         for s in STAGES:
             per_stage[s].append(t.get(s, 0.0))
     out = {s: _percentiles(v) for s, v in per_stage.items()}

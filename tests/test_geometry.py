@@ -482,7 +482,57 @@ def test_refiner_matching_read_from_the_model_config():
     assert refiner_matching(old) == (None, None, None)
     spec = refiner_matching({**old, "match_sizes": [6, 8, 0]})
     assert spec[2] is None
-    (m1, h1), (m2, h2) = spec[:2]
+    (m1, h1, t1), (m2, h2, t2) = spec[:2]
     assert (m1, m2) == (6, 8)
     assert h1.shape == (48, 3) and h2.shape == (24, 3)
     assert h1.max() == pytest.approx(0.5) and h2.max() == pytest.approx(0.25)
+    assert t1 is None and t2 is None  # no translation matching unless the config asks
+    ranges = {"range_offset": 0.25, "range_scale": 0.3}
+    spec = refiner_matching({**old, **ranges, "match_sizes": [6, 8, 0], "match_translation": True})
+    t1, t2 = spec[0].translations, spec[1].translations
+    assert t1.shape == (48, 6) and t2.shape == (24, 6)
+    assert np.abs(t1[:32, 3:5]).max() == pytest.approx(0.25)  # offsets, halved per stage
+    assert np.abs(t2[:16, 3:5]).max() == pytest.approx(0.125)
+    assert np.abs(t1[32:, 5]).max() == pytest.approx(0.3) and np.abs(t2[16:, 5]).max() == 0.15
+
+
+def test_translation_hypotheses_one_component_each():
+    from service.geometry.cascade import translation_hypotheses
+
+    t = translation_hypotheses(0.2, 0.3, 4)
+    assert t.shape == (12, 6)
+    assert np.count_nonzero(t[:, :3]) == 0  # no rotation
+    assert np.count_nonzero(t, axis=1).max() == 1
+    np.testing.assert_allclose(t[:4, 3], [-0.2, -0.2 / 3, 0.2 / 3, 0.2])
+    np.testing.assert_allclose(t[4:8, 4], [-0.2, -0.2 / 3, 0.2 / 3, 0.2])
+    np.testing.assert_allclose(t[8:, 5], [-0.3, -0.1, 0.1, 0.3])
+
+
+def test_shift_grids_read_the_cube_where_the_moved_pose_shows_it():
+    """Translation matching: the query grid of hypothesis h is where the pose the stage would
+    output for residual h projects the match cube's object points; the supports' grid is the
+    cube where they see it; a zero residual reads the query where the rotation matching does."""
+    from service.cascade.config import Matching
+    from service.cascade.pipeline import stage_inputs
+    from service.geometry.cascade import sampling_grid, translation_hypotheses, volume_points
+
+    K = g.crop_intrinsics(150.0)
+    pose = g.make_pose(g.rot_x(0.4) @ g.rot_y(-0.2), [0.3, -0.2, 5.0])
+    sup_K = [g.crop_intrinsics(160.0)] * 2
+    sup_P = [g.make_pose(g.rot_y(0.3), [0, 0, 4.5]), g.make_pose(g.rot_x(-0.3), [0, 0, 5.5])]
+    shifts = np.vstack([np.zeros((1, 6)), translation_hypotheses(0.2, 0.3, 4)])
+    m = 3
+    x = stage_inputs(pose, K, sup_K, sup_P, 4, 128, Matching(m, np.zeros((1, 3)), shifts))
+    assert x.shift_query_grid.shape == (13, m**3, 2) and x.shift_support_grid.shape == (2, 27, 2)
+    cube = volume_points(x.pose_stage, m)  # object-frame points of the match cube
+    for h, r in enumerate(shifts):
+        np.testing.assert_allclose(x.shift_query_grid[h], sampling_grid(cube, K, x.apply(r), 128),
+                                   atol=1e-6)
+    np.testing.assert_allclose(x.shift_query_grid[0], x.match_query_grid, atol=1e-6)
+    for k, p, grid in zip(sup_K, sup_P, x.shift_support_grid, strict=True):
+        np.testing.assert_allclose(grid, sampling_grid(cube, k, p, 128), atol=1e-6)
+    # moving the object nearer (log2 scale +0.3) spreads its points out in the query
+    near = x.shift_query_grid[12]
+    assert x.apply(shifts[12])[2, 3] < pose[2, 3]
+    spread = lambda a: np.linalg.norm(a - a.mean(0), axis=1).mean()  # noqa: E731
+    assert spread(near) == pytest.approx(spread(x.shift_query_grid[0]) * 2**0.3, rel=0.05)

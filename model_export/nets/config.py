@@ -70,6 +70,9 @@ class RefinerConfig:
     # per stage, the edge of the cube compared with the query under each rotation-bin
     # hypothesis (0 or absent: no matching); the match scores add to the rotation logits
     match_sizes: tuple[int, ...] = (8, 8, 8)
+    # also score the offset and scale bins by matching: the match cube's object points read
+    # in the query where the pose moved by each bin would show them, against the supports
+    match_translation: bool = False
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     ce_weight: float = 0.1
 
@@ -106,6 +109,7 @@ class ModelConfig:
                                        **tup(d["detector"])}),
             selector=SelectorConfig(**tup(d["selector"])),
             refiner=RefinerConfig(**{"similarity": False, "match_sizes": (),
+                                     "match_translation": False,
                                      **tup(d["refiner"])}),
         )
 

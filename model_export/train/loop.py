@@ -66,6 +66,10 @@ def parse(argv=None) -> argparse.Namespace:
                     help="give the selector its own stride-8 top-down path (FeatureConfig."
                          "retrieval), started as a copy of the f8 path unless the --init "
                          "checkpoint has one")
+    ap.add_argument("--match-translation", action="store_true",
+                    help="score the refiner's offset and scale bins by matching too "
+                         "(RefinerConfig.match_translation; its weights start at zero, so a "
+                         "warm start begins where the --init checkpoint was)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--ckpt-every", type=int, default=100)
@@ -166,14 +170,22 @@ def main(argv=None) -> None:
     cfg = PROFILES[args.profile]
     if args.retrieval_head:
         cfg = replace(cfg, feature=replace(cfg.feature, retrieval=True))
+    if args.match_translation:
+        cfg = replace(cfg, refiner=replace(cfg.refiner, match_translation=True))
     model = Cas6D(cfg)
     for name in filter(None, args.freeze.split(",")):
         frozen = (model.features.fpn_parameters() if name == "fpn"
                   else getattr(model, name).parameters())
         for p in frozen:
             p.requires_grad_(False)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
+    # new zero-started layers (the translation matching's) learn at 10x the rate, so they can
+    # grow to the rotation matching's scale within a short warm-started run
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    fresh = [p for n, p in named if ".shift." in n]
+    groups = [{"params": [p for n, p in named if ".shift." not in n]}]
+    if fresh:
+        groups.append({"params": fresh, "lr": 10 * args.lr})
+    opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=1e-4)
     step = 0
     last = out / "last.pt"
     if last.exists():
@@ -220,7 +232,7 @@ def main(argv=None) -> None:
             loss.backward()
             for k, v in stats.items():
                 acc.setdefault(f"{m}_{k}", []).append(v)
-        torch.nn.utils.clip_grad_norm_(params, 5.0)
+        torch.nn.utils.clip_grad_norm_([p for _, p in named], 5.0)
         opt.step()
         sched.step()
         step += 1
@@ -241,17 +253,25 @@ def main(argv=None) -> None:
             writer.writerow(row)
             log_f.flush()
         if step % args.ckpt_every == 0 or step == args.steps:
-            save_state(last, model, opt, step, args)
-            model.save(out / "model.pt", provenance={
-                "data": "synthetic renders (model_export.synth, train split)",
-                "steps": step, "profile": args.profile, "modules": modules,
-                "warm_start": args.init, "freeze": args.freeze,
-                "synth_refiner": args.synth_refiner, "synth_detector": args.synth_detector,
-                "selector_soft_deg": args.selector_soft_deg,
-                "retrieval_head": args.retrieval_head,
-                "train_minutes": round((time.time() - t0) / 60, 1)})
-            plot_curves(log_path, out / "curves.png")
+            _checkpoint(out, model, opt, step, args, modules, t0)
+    if step % args.ckpt_every and step < args.steps:  # stopped by --time-limit: keep its steps
+        _checkpoint(out, model, opt, step, args, modules, t0)
     log_f.close()
+
+
+def _checkpoint(out: Path, model: Cas6D, opt, step: int, args, modules, t0: float) -> None:
+    """`last.pt` (to resume from), `model.pt` with its provenance, and the curves."""
+    save_state(out / "last.pt", model, opt, step, args)
+    model.save(out / "model.pt", provenance={
+        "data": "synthetic renders (model_export.synth, train split)",
+        "steps": step, "profile": args.profile, "modules": modules,
+        "warm_start": args.init, "freeze": args.freeze,
+        "synth_refiner": args.synth_refiner, "synth_detector": args.synth_detector,
+        "selector_soft_deg": args.selector_soft_deg,
+        "retrieval_head": args.retrieval_head,
+        "match_translation": args.match_translation,
+        "train_minutes": round((time.time() - t0) / 60, 1)})
+    plot_curves(out / "log.csv", out / "curves.png")
 
 
 def _metric_keys(module: str) -> list[str]:

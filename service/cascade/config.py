@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from ..geometry.cascade import rotation_hypotheses
+from ..geometry.cascade import rotation_hypotheses, translation_hypotheses
 
 RANKS = ("initial", "confidence", "consensus", "appearance")
 
@@ -93,15 +94,28 @@ class CascadeConfig:
                              f"{self.box_search_views!r}")
 
 
-def refiner_matching(refiner: dict) -> tuple[tuple[int, np.ndarray] | None, ...]:
-    """Per refiner stage, (match cube edge, rotation hypotheses (3·bins, 3)) or None: read
-    from the model config (checkpoint or manifest), so both back ends build the same grids."""
+class Matching(NamedTuple):
+    """One refiner stage's matching: the cube compared with the query under each hypothesis."""
+
+    size: int  # cube edge
+    rotations: np.ndarray  # (3·bins, 3) axis-angle hypotheses, one rotation component each
+    translations: np.ndarray | None = None  # (3·bins, 6) offset / scale hypotheses, or None
+
+
+def refiner_matching(refiner: dict) -> tuple[Matching | None, ...]:
+    """Per refiner stage, its `Matching` or None: read from the model config (checkpoint or
+    manifest), so both back ends build the same grids.  Translation hypotheses only with
+    `match_translation` (configs from before it existed have none)."""
     sizes = tuple(refiner.get("match_sizes", ()))
     out = []
     for s in range(len(refiner["volume_sizes"])):
         if s >= len(sizes) or not sizes[s]:
             out.append(None)
             continue
-        r = refiner["range_rot"] * refiner["anneal"] ** s
-        out.append((int(sizes[s]), rotation_hypotheses(r, int(refiner["bins"][s]))))
+        f, bins = refiner["anneal"] ** s, int(refiner["bins"][s])
+        shifts = (translation_hypotheses(refiner["range_offset"] * f,
+                                         refiner["range_scale"] * f, bins)
+                  if refiner.get("match_translation", False) else None)
+        out.append(Matching(int(sizes[s]), rotation_hypotheses(refiner["range_rot"] * f, bins),
+                            shifts))
     return tuple(out)

@@ -37,7 +37,7 @@ class ModelManifest:
 
     @property
     def refiner_match(self):
-        """Per stage (match cube edge, rotation hypotheses) or None (`config.refiner_matching`)."""
+        """Per stage `config.Matching` or None (`config.refiner_matching`)."""
         from .config import refiner_matching
 
         return refiner_matching(self.data["config"]["refiner"])

@@ -52,6 +52,9 @@ class StageInputs:
     support_grid: np.ndarray  # (V, n³, 2)
     match_query_grid: np.ndarray | None = None  # (m³, 2): the match cube in the query crop
     match_support_grid: np.ndarray | None = None  # (V, H, m³, 2): under each rotation hypothesis
+    shift_query_grid: np.ndarray | None = None  # (Ht, m³, 2): the match cube's object points
+    # seen in the query from the pose moved by each translation hypothesis
+    shift_support_grid: np.ndarray | None = None  # (V, m³, 2): the same points in the supports
 
     def apply(self, residual: np.ndarray) -> np.ndarray:
         """The pose (query crop camera) after this stage's predicted residual."""
@@ -68,9 +71,11 @@ def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_p
     """Grids of the stage cube (n³ cells about the current pose) in the query crop and supports.
 
     `pose_crop` is the current normalised pose in the query crop camera;
-    `support_poses` are normalised poses in each support crop camera.  `match` = (m, rotation
-    hypotheses) adds the grids of an m³ cube under each hypothesis, which the stage compares
-    with the query to score its rotation bins.
+    `support_poses` are normalised poses in each support crop camera.  `match`
+    (`config.Matching`) adds the grids of an m³ cube under each rotation hypothesis, which
+    the stage compares with the query to score its rotation bins; with translation
+    hypotheses, also where the query shows the cube's object points when the pose is moved
+    by each one (the supports see them where they are), to score the offset and scale bins.
     """
     cam = stage_camera(K_crop, pose_crop, size)
     pose_stage = cam.pose_to_crop(pose_crop)
@@ -78,11 +83,16 @@ def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_p
     pairs = list(zip(support_K, support_poses, strict=True))
     match_grids = ()
     if match is not None:
-        m, omegas = match
+        m, omegas, shifts = match
         hyp = hypothesis_points(pose_stage, m, omegas).reshape(-1, 3)
-        match_grids = (sampling_grid(volume_points(pose_stage, m), K_crop, pose_crop, size),
+        cube = volume_points(pose_stage, m)
+        match_grids = (sampling_grid(cube, K_crop, pose_crop, size),
                        np.stack([sampling_grid(hyp, k, p, size).reshape(len(omegas), m**3, 2)
                                  for k, p in pairs]))
+        if shifts is not None:
+            moved = [cam.pose_from_crop(pose_update(pose_stage, r, cam.K)) for r in shifts]
+            match_grids += (np.stack([sampling_grid(cube, K_crop, p, size) for p in moved]),
+                            np.stack([sampling_grid(cube, k, p, size) for k, p in pairs]))
     return StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
                        np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]),
                        *match_grids)
@@ -94,6 +104,9 @@ def stack_grids(inputs: list[StageInputs]) -> tuple[np.ndarray, ...]:
     if inputs[0].match_query_grid is not None:
         grids += [np.stack([x.match_query_grid for x in inputs]),
                   np.stack([x.match_support_grid for x in inputs])]
+    if inputs[0].shift_query_grid is not None:
+        grids += [np.stack([x.shift_query_grid for x in inputs]),
+                  np.stack([x.shift_support_grid for x in inputs])]
     return tuple(grids)
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 class StageRunners(Protocol):
     refiner_sizes: tuple[int, ...]  # volume edge per stage
-    refiner_match: tuple  # per stage (match cube edge, rotation hypotheses (H,3)) or None
+    refiner_match: tuple  # per stage `config.Matching` or None
     detector_colour: bool  # the detector takes the query's colour map as a third input
     feature_outputs: tuple[str, ...]  # names of `features`' outputs (`feature_output_names`)
 
@@ -35,7 +35,8 @@ class StageRunners(Protocol):
                query_grid: np.ndarray, support_grid: np.ndarray, *match_grids: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(K,C,H,W), (K,V,C,H,W), (K,n³,2), (K,V,n³,2) [, (K,m³,2), (K,V,H,m³,2) for a stage
-        with rotation matching] -> residual (K,6), logits, conf (K,)."""
+        with rotation matching [, (K,Ht,m³,2), (K,V,m³,2) with translation matching]] ->
+        residual (K,6), logits, conf (K,)."""
 
 
 def feature_output_names(retrieval: bool, trunk16: bool) -> tuple[str, ...]:

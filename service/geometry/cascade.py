@@ -74,6 +74,15 @@ def rotation_hypotheses(range_rot: float, bins: int) -> np.ndarray:
     return out.reshape(-1, 3)
 
 
+def translation_hypotheses(range_offset: float, range_scale: float, bins: int) -> np.ndarray:
+    """(3·bins, 6) residuals: the image-plane offset x, offset y and log2 scale alone at each
+    bin centre (component-major), the candidates a stage's translation bins choose between."""
+    out = np.zeros((3, bins, 6))
+    for c, r in enumerate((range_offset, range_offset, range_scale)):
+        out[c, :, 3 + c] = np.linspace(-r, r, bins)
+    return out.reshape(-1, 6)
+
+
 def hypothesis_points(pose_stage: np.ndarray, n: int, omegas: np.ndarray) -> np.ndarray:
     """(H, n³, 3) object-frame points of the stage cube under each rotation hypothesis.
 

@@ -46,6 +46,29 @@ def test_frozen_subnetworks_do_not_move(tmp_path):
     assert moved and all(k.startswith("refiner.") for k in moved), sorted(moved)[:5]
 
 
+def test_a_run_stopped_by_its_time_limit_keeps_its_steps(tmp_path):
+    """`--time-limit` ends a run between checkpoints: the steps since the last one are
+    saved, so a resume starts there.  Also trains with `--match-translation`: the flag reaches
+    the saved config, and the new layers (which start at zero) move."""
+    from model_export.nets import Cas6D
+    from model_export.train.loop import main
+
+    out = tmp_path / "run"
+    main(["--out", str(out), "--modules", "refiner", "--batch", "refiner=2", "--steps", "50",
+          "--log-every", "1", "--val-every", "100", "--val-batches", "1", "--lr", "1e-2",
+          "--ckpt-every", "100", "--time-limit", "0.02", "--threads", "1",
+          "--freeze", "features,detector,selector", "--match-translation"])
+    state = torch.load(out / "last.pt", weights_only=False)
+    # the limit (1.2 s) is checked before each step and a step takes longer than that
+    # here, so one or two steps ran, none of them at a checkpoint step
+    assert 1 <= state["step"] < 50
+    trained, ckpt = Cas6D.load(out / "model.pt")
+    assert ckpt["provenance"]["steps"] == state["step"]
+    assert ckpt["provenance"]["match_translation"]
+    assert trained.cfg.refiner.match_translation
+    assert float(trained.refiner.stages[0].shift.weight.detach().abs().sum()) > 0
+
+
 def _save_as_before(model, path, section: str, keys):
     """Save `model` with `keys` removed from its config's `section`: a checkpoint as written
     before those options existed."""
