@@ -81,21 +81,20 @@ def stage_inputs(pose_crop: np.ndarray, K_crop: np.ndarray, support_K, support_p
     pose_stage = cam.pose_to_crop(pose_crop)
     pts = volume_points(pose_stage, n)
     pairs = list(zip(support_K, support_poses, strict=True))
-    match_grids = ()
+    x = StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
+                    np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]))
     if match is not None:
         m, omegas, shifts = match
         hyp = hypothesis_points(pose_stage, m, omegas).reshape(-1, 3)
         cube = volume_points(pose_stage, m)
-        match_grids = (sampling_grid(cube, K_crop, pose_crop, size),
-                       np.stack([sampling_grid(hyp, k, p, size).reshape(len(omegas), m**3, 2)
-                                 for k, p in pairs]))
-        if shifts is not None:
-            moved = [cam.pose_from_crop(pose_update(pose_stage, r, cam.K)) for r in shifts]
-            match_grids += (np.stack([sampling_grid(cube, K_crop, p, size) for p in moved]),
-                            np.stack([sampling_grid(cube, k, p, size) for k, p in pairs]))
-    return StageInputs(cam, pose_stage, sampling_grid(pts, K_crop, pose_crop, size),
-                       np.stack([sampling_grid(pts, k, p, size) for k, p in pairs]),
-                       *match_grids)
+        x.match_query_grid = sampling_grid(cube, K_crop, pose_crop, size)
+        x.match_support_grid = np.stack([sampling_grid(hyp, k, p, size).reshape(
+            len(omegas), m**3, 2) for k, p in pairs])
+        if shifts is not None:  # the pose each residual would give, as the stage applies it
+            x.shift_query_grid = np.stack([sampling_grid(cube, K_crop, x.apply(r), size)
+                                           for r in shifts])
+            x.shift_support_grid = np.stack([sampling_grid(cube, k, p, size) for k, p in pairs])
+    return x
 
 
 def stack_grids(inputs: list[StageInputs]) -> tuple[np.ndarray, ...]:

@@ -64,23 +64,25 @@ def volume_points(pose_stage: np.ndarray, n: int) -> np.ndarray:
     return (cam - t) @ R  # R^T (x_cam - t), row-wise
 
 
+def _one_component_hypotheses(ranges, bins: int, width: int, first: int) -> np.ndarray:
+    """(len(ranges)·bins, width) vectors: component `first + c` alone at each of `bins`
+    centres over ±ranges[c] (component-major), the rest zero."""
+    out = np.zeros((len(ranges), bins, width))
+    for c, r in enumerate(ranges):
+        out[c, :, first + c] = np.linspace(-r, r, bins)
+    return out.reshape(-1, width)
+
+
 def rotation_hypotheses(range_rot: float, bins: int) -> np.ndarray:
     """(3·bins, 3) axis-angle residuals: each rotation component alone at each bin centre
     (component-major), the candidates a stage's rotation bins choose between."""
-    centres = np.linspace(-range_rot, range_rot, bins)
-    out = np.zeros((3, bins, 3))
-    for c in range(3):
-        out[c, :, c] = centres
-    return out.reshape(-1, 3)
+    return _one_component_hypotheses((range_rot,) * 3, bins, 3, 0)
 
 
 def translation_hypotheses(range_offset: float, range_scale: float, bins: int) -> np.ndarray:
     """(3·bins, 6) residuals: the image-plane offset x, offset y and log2 scale alone at each
     bin centre (component-major), the candidates a stage's translation bins choose between."""
-    out = np.zeros((3, bins, 6))
-    for c, r in enumerate((range_offset, range_offset, range_scale)):
-        out[c, :, 3 + c] = np.linspace(-r, r, bins)
-    return out.reshape(-1, 6)
+    return _one_component_hypotheses((range_offset, range_offset, range_scale), bins, 6, 3)
 
 
 def hypothesis_points(pose_stage: np.ndarray, n: int, omegas: np.ndarray) -> np.ndarray:

@@ -38,18 +38,15 @@ def test_rows_cover_every_start_and_stage(rows):
                for r in rows if r["start"] == "true")
 
 
-@pytest.mark.parametrize("start", ["depth -0.15", "depth +0.15"])
-def test_stage_one_undoes_a_depth_error(rows, start):
-    r = _row(rows, start, 1)
-    assert r["right_sign"] >= 2 / 3 and r["gain"] > 0.3
-    # the change is in depth, with the sign that undoes the move
-    sign = -1.0 if start.endswith("+0.15") else 1.0
-    assert sign * r["median_depth_change_log2"] > 0.05
-
-
-@pytest.mark.parametrize("start", ["x -0.2", "x +0.2"])
-def test_two_stages_move_a_sideways_error_back(rows, start):
-    r = _row(rows, start, 2)
-    assert r["right_sign"] >= 2 / 3 and r["gain"] > 0.2
-    sign = -1.0 if start.endswith("+0.2") else 1.0
-    assert sign * r["median_x_change_radii"] > 0.04
+@pytest.mark.parametrize("start, stage, key, change, gain", [
+    # stage 1 undoes a depth error, in depth, with the sign that undoes the move
+    ("depth -0.15", 1, "median_depth_change_log2", 0.05, 0.3),
+    ("depth +0.15", 1, "median_depth_change_log2", -0.05, 0.3),
+    # two stages move a sideways error back
+    ("x -0.2", 2, "median_x_change_radii", 0.04, 0.2),
+    ("x +0.2", 2, "median_x_change_radii", -0.04, 0.2),
+])
+def test_a_moved_start_is_moved_back(rows, start, stage, key, change, gain):
+    r = _row(rows, start, stage)
+    assert r["right_sign"] >= 2 / 3 and r["gain"] > gain
+    assert r[key] / change > 1.0  # same sign as `change`, and larger
