@@ -16,6 +16,10 @@ the box search.
 Translation: on LM-O queries, the true pose and the true pose moved in depth or sideways,
 chained through the stages: how far each stage moves it back, and how far it drifts from
 the truth.
+Photo edits: the depth change from the true LM-O pose when only the query photo's quality
+changes (blur, sharpening, noise, JPEG, contrast).
+Synthetic translation: the translation table on held-out renders, one table per render
+setting (`--synth-translation`), optionally showing named meshes (`--synth-targets`).
 Selector: on LM-O queries cropped at the true centre and size (so detection errors do not
 count), how often its first / first three views are the support view nearest to the true
 viewpoint, and the angle between the true viewpoint and the first view's; the same for an
@@ -56,7 +60,7 @@ from service.geometry import (
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners
-from .train.data import parse_synth, torch_loader
+from .train.data import parse_synth, synth_config, torch_loader
 from .train.objectives import COMPONENTS, STRIDE, _chw, moved_pose, refiner_loss
 
 NAMES = ("rotation", "offset", "scale")
@@ -203,28 +207,35 @@ def framing_report(model, root: str, objects, shots: int, limit: int,
     return rows
 
 
-def synthetic_framing_report(model, groups: int, per_group: int, seed: int = 999,
-                             synth: dict | None = None) -> list[dict]:
-    """`framing_report` on held-out synthetic objects (detector validation scenes, 16-view
-    support sets; `synth` overrides their SynthConfig), all queries pooled: a check of the
-    box search on data it was not tuned on."""
+def _synthetic_groups(model, groups: int, per_group: int, seed: int = 999,
+                      synth: dict | None = None):
+    """(pipeline, prepared support, queries) per held-out synthetic object: detector
+    validation scenes with their 16-view support sets (`synth` overrides their
+    SynthConfig); `model` is a `Cas6D` or a set of runners."""
     from service.support import SupportSet, SupportView
 
-    from .synth import SynthConfig, make_generator
+    from .synth import make_generator
 
     runners = TorchRunners(model) if isinstance(model, Cas6D) else model
-    cfg = SynthConfig(split="val", **(synth or {}))
+    cfg = synth_config("val", synth)
     gen = make_generator("detector", seed, cfg)
     pipe = CascadePipeline(runners, CascadeConfig())
-    errs: dict[str, list] = {}
     for g in range(groups):
         sup = gen.group(g).support
         views = [SupportView(img, k, p) for img, k, p in zip(sup.images, sup.K, sup.poses,
                                                              strict=True)]
         support = SupportSet(f"synthetic-{g}", ObjectFrame(np.zeros(3), 2.0, sup.up), views)
         prep = prepare_support(support, runners, pipe.cfg)
-        for i in range(per_group):
-            smp = gen(g * cfg.group_size + i)
+        yield pipe, prep, [gen(g * cfg.group_size + i) for i in range(per_group)]
+
+
+def synthetic_framing_report(model, groups: int, per_group: int, seed: int = 999,
+                             synth: dict | None = None) -> list[dict]:
+    """`framing_report` on held-out synthetic objects (`_synthetic_groups`), all queries
+    pooled: a check of the box search on data it was not tuned on."""
+    errs: dict[str, list] = {}
+    for pipe, prep, samples in _synthetic_groups(model, groups, per_group, seed, synth):
+        for smp in samples:
             _framing_errors(pipe, prep, smp.image, smp.K, smp.center, smp.scale, errs)
     return _framing_rows("synthetic", errs)
 
@@ -309,6 +320,47 @@ TRANSLATION_STARTS = (("true", 0.0, 0.0), ("depth -0.15", -0.15, 0.0),
                       ("depth +0.15", 0.15, 0.0), ("x -0.2", 0.0, -0.2), ("x +0.2", 0.0, 0.2))
 
 
+def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
+                       truth: np.ndarray, moves: dict) -> None:
+    """Chain the `TRANSLATION_STARTS` built from the true pose `truth` (normalised frame)
+    through every stage and append, per start, each stage's (log2 depth change, sideways
+    change in radii) from the start to `moves[start]`."""
+    from service.cascade.pipeline import Candidate
+
+    starts = []
+    for _, ds, dx in TRANSLATION_STARTS:
+        p = truth.copy()
+        p[:, 3] *= 2.0 ** ds
+        p[0, 3] += dx
+        starts.append(p)
+    cands = [Candidate(-1, 0.0, float("nan"), p, [p]) for p in starts]
+    pipe.refine(prep, image, K, cands, len(pipe.runners.refiner_sizes))
+    for (name, _, _), c, p in zip(TRANSLATION_STARTS, cands, starts, strict=True):
+        moves.setdefault(name, []).append(
+            [(np.log2(np.linalg.norm(s[:, 3]) / np.linalg.norm(p[:, 3])),
+              (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3]) for s in c.stage_poses[1:]])
+
+
+def _translation_rows(obj, moves: dict) -> list[dict]:
+    """Per start and stage: median depth / sideways change, and for a moved start the share
+    moved back with the right sign and the median correction over the move."""
+    rows = []
+    for name, ds, dx in TRANSLATION_STARTS:
+        m = np.asarray(moves[name])  # (queries, stages, 2)
+        moved, comp = (ds, 0) if ds else (dx, 1)
+        for s in range(m.shape[1]):
+            row = {"object": obj, "start": name, "stage": s + 1, "n": len(m),
+                   "median_depth_change_log2": float(np.median(m[:, s, 0])),
+                   "median_x_change_radii": float(np.median(m[:, s, 1])),
+                   "right_sign": None, "gain": None}
+            if moved:
+                back = m[:, s, comp] * -np.sign(moved)
+                row["right_sign"] = float(np.mean(back > 0))
+                row["gain"] = float(np.median(back) / abs(moved))
+            rows.append(row)
+    return rows
+
+
 def translation_response(model, root: str, objects, shots: int, limit: int,
                          skip: int = 0) -> list[dict]:
     """The refiner's translation outputs on LM-O: the true pose, and the true pose moved in
@@ -318,40 +370,90 @@ def translation_response(model, root: str, objects, shots: int, limit: int,
     and for a moved start the share moved back with the right sign and the median
     correction over the move (1 = undone).  From the true pose any change is drift.
     `model` is a `Cas6D` or a set of runners (e.g. the shipped onnxruntime sessions)."""
+    rows = []
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
+        frame = task.support.frame
+        moves: dict[str, list] = {}
+        for q in task.queries:
+            _translation_moves(pipe, prep, q.read_image(), q.K, frame.normalise_pose(q.pose),
+                               moves)
+        rows += _translation_rows(obj, moves)
+    return rows
+
+
+def synthetic_translation_response(model, groups: int, per_group: int, seed: int = 999,
+                                   synth: dict | None = None, label: str = "synthetic"
+                                   ) -> list[dict]:
+    """`translation_response` on held-out synthetic scenes (`_synthetic_groups`), all
+    queries pooled under `label`: run once per render setting (`synth`) to find which one
+    the LM-O depth push follows."""
+    moves: dict[str, list] = {}
+    for pipe, prep, samples in _synthetic_groups(model, groups, per_group, seed, synth):
+        for smp in samples:
+            _translation_moves(pipe, prep, smp.image, smp.K, smp.pose, moves)
+    return _translation_rows(label, moves)
+
+
+def _edit_sharpen(img: np.ndarray, rng) -> np.ndarray:
+    import cv2
+
+    soft = cv2.GaussianBlur(img, (0, 0), 1.0).astype(np.float32)
+    return np.clip(2.0 * img.astype(np.float32) - soft, 0, 255).astype(np.uint8)
+
+
+def _edit_blur(img: np.ndarray, rng) -> np.ndarray:
+    import cv2
+
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def _edit_noise(img: np.ndarray, rng) -> np.ndarray:
+    return np.clip(img + rng.normal(0.0, 8.0, img.shape), 0, 255).astype(np.uint8)
+
+
+def _edit_jpeg(img: np.ndarray, rng) -> np.ndarray:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 30])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _edit_contrast(img: np.ndarray, rng) -> np.ndarray:
+    return np.clip((img.astype(np.float32) - 128.0) * 1.4 + 128.0, 0, 255).astype(np.uint8)
+
+
+# photo edits of the whole query image (uint8 RGB, rng seeded per query)
+PHOTO_EDITS = {"none": lambda img, rng: img, "blur 1 px": _edit_blur, "sharpen": _edit_sharpen,
+               "noise 8": _edit_noise, "jpeg 30": _edit_jpeg, "contrast 1.4": _edit_contrast}
+
+
+def photo_edit_response(model, root: str, objects, shots: int, limit: int,
+                        skip: int = 0) -> list[dict]:
+    """How far the refiner moves the true LM-O pose in depth when the query photo is edited
+    (`PHOTO_EDITS`: blur, unsharp mask, noise, JPEG, contrast) and nothing else changes:
+    a depth output that follows image quality reads it as a depth cue.  Per object and
+    edit, the median log2 depth change from the true pose after stage 1 and after the last
+    stage.  `model` is a `Cas6D` or a set of runners."""
     from service.cascade.pipeline import Candidate
 
     rows = []
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         frame = task.support.frame
-        stages = len(pipe.runners.refiner_sizes)
-        moves = {name: [] for name, _, _ in TRANSLATION_STARTS}  # (stage, depth, x) changes
+        change: dict[str, list] = {name: [] for name in PHOTO_EDITS}
         for q in task.queries:
             truth = frame.normalise_pose(q.pose)
-            starts = []
-            for _, ds, dx in TRANSLATION_STARTS:
-                p = truth.copy()
-                p[:, 3] *= 2.0 ** ds
-                p[0, 3] += dx
-                starts.append(p)
-            cands = [Candidate(-1, 0.0, float("nan"), p, [p]) for p in starts]
-            pipe.refine(prep, q.read_image(), q.K, cands, stages)
-            for (name, _, _), c, p in zip(TRANSLATION_STARTS, cands, starts, strict=True):
-                moves[name].append([(np.log2(np.linalg.norm(s[:, 3]) / np.linalg.norm(p[:, 3])),
-                                     (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3])
-                                    for s in c.stage_poses[1:]])
-        for name, ds, dx in TRANSLATION_STARTS:
-            m = np.asarray(moves[name])  # (queries, stages, 2)
-            moved, comp = (ds, 0) if ds else (dx, 1)
-            for s in range(stages):
-                row = {"object": obj, "start": name, "stage": s + 1, "n": len(m),
-                       "median_depth_change_log2": float(np.median(m[:, s, 0])),
-                       "median_x_change_radii": float(np.median(m[:, s, 1])),
-                       "right_sign": None, "gain": None}
-                if moved:
-                    back = m[:, s, comp] * -np.sign(moved)
-                    row["right_sign"] = float(np.mean(back > 0))
-                    row["gain"] = float(np.median(back) / abs(moved))
-                rows.append(row)
+            image = q.read_image()
+            for name, edit in PHOTO_EDITS.items():
+                c = Candidate(-1, 0.0, float("nan"), truth, [truth])
+                pipe.refine(prep, edit(image, np.random.default_rng(q.image_id)), q.K, [c],
+                            len(pipe.runners.refiner_sizes))
+                change[name].append([np.log2(np.linalg.norm(p[:, 3]) / np.linalg.norm(
+                    truth[:, 3])) for p in c.stage_poses[1:]])
+        for name, m in change.items():
+            m = np.asarray(m)
+            rows.append({"object": obj, "edit": name, "n": len(m),
+                         "median_depth_change_log2_stage1": float(np.median(m[:, 0])),
+                         "median_depth_change_log2_last": float(np.median(m[:, -1]))})
     return rows
 
 
@@ -398,6 +500,21 @@ def main(argv=None) -> None:
                     help="SynthConfig overrides of those objects' scenes, e.g. "
                          "'detector_session_bg=1' (queries against the support capture's "
                          "own background photos)")
+    ap.add_argument("--photo-edits", action="store_true",
+                    help="also the depth change from the true LM-O pose with the query photo "
+                         "blurred, sharpened, noised, JPEG-compressed or contrast-stretched")
+    ap.add_argument("--synthetic-translation", type=int, default=0, metavar="GROUPS",
+                    help="also the translation table on this many held-out synthetic objects "
+                         "(--per-group queries each), once per --synth-translation setting")
+    ap.add_argument("--synth-translation", action="append", default=None, metavar="SPEC",
+                    help="SynthConfig overrides of those scenes, repeatable (one table each; "
+                         "'' = the validation defaults), e.g. 'support.resolution=0.4:0.6'")
+    ap.add_argument("--synth-targets", default="", metavar="IDS",
+                    help="comma-separated mesh ids the synthetic translation scenes show, one "
+                         "per group in turn (e.g. 'ply:../shared/data/lmo/models/obj_000005.ply': "
+                         "renders of an evaluation object, measured, never trained on)")
+    ap.add_argument("--per-group", type=int, default=6,
+                    help="queries per synthetic object in the translation table")
     ap.add_argument("--fuse-weight", type=float, default=CascadeConfig().trunk_weight,
                     help="weight of the trunk's stride-16 cosine in the selector table's "
                          "fused view scores (`fused_view_scores`; default: the pipeline's "
@@ -467,18 +584,32 @@ def main(argv=None) -> None:
                   for r in frame])
     trans = [] if args.skip_translation else translation_response(
         lmo_model, args.lmo, objects, args.shots, args.limit, args.skip)
+    if args.synthetic_translation:
+        for spec in args.synth_translation or [""]:
+            synth = parse_synth(spec)
+            if args.synth_targets:
+                synth["targets"] = tuple(args.synth_targets.split(","))
+            trans += synthetic_translation_response(
+                lmo_model, args.synthetic_translation, args.per_group, synth=synth,
+                label=f"synthetic {spec or 'defaults'}")
     _print_table(["object", "start", "stage", "n", "median depth change (log2)",
                   "median x change (radii)", "right sign %", "median correction / move"],
                  [[r["object"], r["start"], r["stage"], r["n"],
                    f"{r['median_depth_change_log2']:+.3f}", f"{r['median_x_change_radii']:+.3f}",
                    _fmt(r["right_sign"], True),
                    "-" if r["gain"] is None else f"{r['gain']:.2f}"] for r in trans])
+    edits = photo_edit_response(lmo_model, args.lmo, objects, args.shots, args.limit,
+                                args.skip) if args.photo_edits else []
+    _print_table(["object", "photo edit", "n", "median depth change (log2), stage 1",
+                  "after the last stage"],
+                 [[r["object"], r["edit"], r["n"], f"{r['median_depth_change_log2_stage1']:+.3f}",
+                   f"{r['median_depth_change_log2_last']:+.3f}"] for r in edits])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
                        "detector": det, "selector": sel, "framing": frame,
-                       "translation": trans}, f, indent=1)
+                       "translation": trans, "photo_edits": edits}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -132,6 +132,7 @@ def score_estimate(est: PoseEstimate | None, query: EvalQuery, target: EvalTarge
                                                        center=target.frame.center,
                                                        diameter=target.frame.diameter)))
     e["sel_top1"], e["sel_topk"] = _selection(est, query, target)
+    e["best_of_k"] = _best_of_k(est, query, target)
     stages = []
     for sp in ([] if est is None else est.stage_poses):
         se = metrics.pose_errors(None if sp is None else np.asarray(sp, float), query.pose_gt,
@@ -140,6 +141,19 @@ def score_estimate(est: PoseEstimate | None, query: EvalQuery, target: EvalTarge
                                           "prj5")})
     e["stages"] = stages
     return e
+
+
+def _best_of_k(est: PoseEstimate | None, query: EvalQuery, target: EvalTarget) -> dict | None:
+    """The best any of the K ranked candidates reaches (success if one succeeds, the
+    smallest rotation error): what a perfect best-of-K ranker would score.  None without
+    candidates."""
+    poses = [] if est is None else [c.pose for c in est.candidates if c.pose is not None]
+    if not poses:
+        return None
+    errs = [metrics.pose_errors(np.asarray(p, float), query.pose_gt, query.K, target.points,
+                                target.diameter, target.symmetric) for p in poses]
+    return {"add01": any(e["add01"] for e in errs), "prj5": any(e["prj5"] for e in errs),
+            "rot_err_deg": min(e["rot_err_deg"] for e in errs), "k": len(errs)}
 
 
 def _selection(est: PoseEstimate | None, query: EvalQuery, target: EvalTarget):
@@ -233,6 +247,12 @@ def summarise(records: Sequence[dict], **keys) -> dict:
         "sel_topk": _frac_known(records, "sel_topk"),
         "ms_per_query": float(np.mean([r["ms"] for r in records])) if n else 0.0,
     })
+    if any(r.get("best_of_k") for r in records):  # a failed query counts as a miss
+        best = [r.get("best_of_k") or {"add01": False, "prj5": False, "rot_err_deg": math.inf}
+                for r in records]
+        row.update({"best_of_k_add01": float(np.mean([b["add01"] for b in best])),
+                    "best_of_k_prj5": float(np.mean([b["prj5"] for b in best])),
+                    "best_of_k_rot_median_deg": _median([b["rot_err_deg"] for b in best])})
     n_stages = max((len(r["stages"]) for r in records), default=0)
     if n_stages:
         stages = []

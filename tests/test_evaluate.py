@@ -74,9 +74,45 @@ def test_summarise_counts_failures_as_inf():
     for r in recs[1:]:
         r["stages"] = [{"rot_err_deg": 5.0, "proj": 4.0, "add01": False, "prj5": True}]
     st = ev.summarise(recs, object=1, shots=16, estimator="x")["stages"]
+    assert "best_of_k_add01" not in ev.summarise(recs, object=1, shots=16, estimator="x")
     assert [s["name"] for s in st] == ["init", "stage 1"]
     assert st[0]["rot_err_median_deg"] == 5.0 and st[0]["prj5"] == pytest.approx(2 / 3)
     assert math.isinf(st[1]["rot_err_median_deg"])  # missing stage counts as inf
+
+
+def test_best_of_k_is_the_best_any_candidate_reaches():
+    """Best of K: a query succeeds when any of its candidates does, with the smallest
+    rotation error; a query without an answer counts as a miss."""
+    from service.estimators.base import Candidate, PoseEstimate
+
+    pts = np.random.default_rng(0).normal(0, 50, (200, 3))
+    gt = np.hstack([np.eye(3), [[0.0], [0.0], [800.0]]])
+    target = ev.EvalTarget(points=pts, diameter=200.0, symmetric=False)
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    query = ev.EvalQuery("q", Path("q.png"), K, gt, np.array([200.0, 120, 440, 360]))
+    turned = gt.copy()
+    turned[:, :3] = cv2_rodrigues([0.0, 0.0, np.radians(30.0)])
+    far = gt.copy()
+    far[2, 3] = 1000.0
+    est = PoseEstimate(turned, 1.0, candidates=[Candidate(turned, 1.0), Candidate(far, 0.5),
+                                                Candidate(gt, 0.1)])
+    e = ev.score_estimate(est, query, target)
+    assert not e["add01"] and e["best_of_k"]["add01"] and e["best_of_k"]["prj5"]
+    assert e["best_of_k"]["k"] == 3 and e["best_of_k"]["rot_err_deg"] == pytest.approx(0, abs=1e-4)
+    assert e["rot_err_deg"] == pytest.approx(30.0)
+    missed = ev.score_estimate(None, query, target)
+    assert missed["best_of_k"] is None
+    for r in (e, missed):
+        r.update({"ms": 1.0, "found": r["best_of_k"] is not None, "error": None})
+    row = ev.summarise([e, missed], object=1, shots=16, estimator="x")
+    assert row["add01"] == 0.0 and row["best_of_k_add01"] == 0.5
+    assert row["best_of_k_rot_median_deg"] == math.inf  # the miss is inf, so is the median
+
+
+def cv2_rodrigues(rvec) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(rvec, float))[0]
 
 
 @needs_lmo

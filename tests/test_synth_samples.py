@@ -251,3 +251,22 @@ def test_refiner_start_from_support_views():
     s = make_generator("refiner", 2, cfg)(0)
     assert 0 <= s.start_view < 8
     assert np.abs(compose(s.delta, s.pose_init) - s.pose_gt).max() < 1e-6
+
+
+def test_named_targets_replace_only_the_target():
+    """`SynthConfig.targets` (diagnostics) puts the named meshes in turn in the groups' scenes;
+    the other objects of each scene are the ones the default draw gives."""
+    from dataclasses import replace
+
+    from tests.shared_data import LMO
+
+    can = f"ply:{LMO / 'models' / 'obj_000005.ply'}"
+    if not (LMO / "models" / "obj_000005.ply").exists():
+        pytest.skip("LM-O models not laid beside the checkout")
+    named = make_generator("detector", 7, replace(SMALL, targets=(can, "hope:obj_000001")))
+    plain = make_generator("detector", 7, SMALL)
+    assert [named.group(g).target.id for g in range(3)] == [can, "hope:obj_000001", can]
+    for g in range(3):
+        assert [o.id for o in named.group(g).others] == [o.id for o in plain.group(g).others]
+    sample = named(0)
+    assert sample.object_id == can and sample.mask.any()

@@ -102,6 +102,10 @@ class SynthConfig:
     emulate_resolution: bool = True  # small objects: render the crop at source resolution
     effects: EffectConfig = field(default_factory=EffectConfig)
     support: SupportConfig = field(default_factory=SupportConfig)
+    # diagnostics: the target object of group g is targets[g % len] (mesh ids, e.g.
+    # "ply:<path>") instead of a draw from the split; the rest of each scene is unchanged.
+    # For measuring a named object's renders, never for training on evaluation objects.
+    targets: tuple = ()
 
 
 # ------------------------------------------------------------------ sample types
@@ -271,6 +275,8 @@ class _Generator:
         target = self.lib.get(tid)
         if not tid.startswith("proc:") and rng.random() < self.cfg.recolor_prob:
             target = recolor(target, rng)
+        if self.cfg.targets:  # after the draws above, so the scene's other draws stay put
+            target = self.lib.get(self.cfg.targets[g % len(self.cfg.targets)])
         others = []
         while len(others) < 4:
             oid = self.lib.sample_id(rng)

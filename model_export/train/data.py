@@ -44,7 +44,7 @@ class ModuleStream:
     def __init__(self, module: str, seed: int, split: str = "train",
                  selector_views: int = SELECTOR_VIEWS, synth: dict | None = None):
         self.module = module
-        self.cfg = SynthConfig(split=split, **(synth or {}))
+        self.cfg = synth_config(split, synth)
         self.gen = make_generator(module, seed, self.cfg)
         self.selector_views = selector_views
         self._rot_cache: OrderedDict = OrderedDict()
@@ -117,26 +117,60 @@ def collate(items: list[dict]) -> dict:
     return {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 
-def parse_synth(spec: str | None) -> dict:
-    """"mesh_prob=0.6,distractors=4:7" -> SynthConfig overrides, checked by name: a number,
-    or a range `LO:HI` for a tuple field (integers stay integers)."""
-    from dataclasses import fields
+def _field_type(cls, path: str):
+    """The dataclass holding the last name of a dotted SynthConfig field path when that
+    name is a plain (non-config) field, else None."""
+    from dataclasses import MISSING, fields
 
+    names = path.split(".")
+    for i, name in enumerate(names):
+        f = {f.name: f for f in fields(cls)}.get(name)
+        if f is None:
+            return None
+        nested = f.default_factory is not MISSING  # nested configs are default factories
+        if i == len(names) - 1:
+            return None if nested else cls
+        if not nested:
+            return None
+        cls = type(f.default_factory())
+    return None
+
+
+def parse_synth(spec: str | None) -> dict:
+    """"mesh_prob=0.6,distractors=4:7,support.resolution=0.4:0.6" -> SynthConfig overrides,
+    checked by name: a number, or a range `LO:HI` for a tuple field (integers stay
+    integers); a dotted name reaches a nested config (`support.`, `effects.`,
+    `support.effects.`).  `synth_config` applies them."""
     if not spec:
         return {}
-    names = {f.name for f in fields(SynthConfig)}
     out = {}
     for part in spec.split(","):
         key, _, value = part.partition("=")
-        if key not in names or not value:
+        if _field_type(SynthConfig, key) is None or not value:
             raise ValueError(f"synthetic-data override {part!r}: expected NAME=NUMBER or "
-                             f"NAME=LO:HI with NAME a SynthConfig field")
+                             f"NAME=LO:HI with NAME a SynthConfig field (dotted for the "
+                             f"support and effects configs)")
         nums = [float(v) for v in value.split(":")]
         if len(nums) > 1:
             out[key] = tuple(int(v) if v.is_integer() else v for v in nums)
         else:
             out[key] = nums[0]
     return out
+
+
+def synth_config(split: str = "train", synth: dict | None = None) -> SynthConfig:
+    """SynthConfig for `split` with `parse_synth`'s overrides, nested ones included."""
+    from dataclasses import replace
+
+    def apply(cfg, over: dict):
+        top = {k: v for k, v in over.items() if "." not in k}
+        for name in {k.split(".", 1)[0] for k in over if "." in k}:
+            inner = {k.split(".", 1)[1]: v for k, v in over.items()
+                     if k.startswith(name + ".")}
+            top[name] = apply(getattr(cfg, name), inner)
+        return replace(cfg, **top)
+
+    return apply(SynthConfig(split=split), synth or {})
 
 
 def torch_loader(module: str, seed: int, batch: int, workers: int, start: int = 0,

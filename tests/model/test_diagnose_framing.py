@@ -1,5 +1,6 @@
-"""`diagnose.synthetic_framing_report`: the box table on held-out synthetic scenes, through
-the shipped onnxruntime sessions (the numbers themselves are in the README)."""
+"""`diagnose.synthetic_framing_report` and `synthetic_translation_response`: the box and
+translation tables on held-out synthetic scenes, through the shipped onnxruntime sessions
+(the numbers themselves are in the README)."""
 
 from __future__ import annotations
 
@@ -8,18 +9,26 @@ import pytest
 
 pytest.importorskip("torch")
 
-from model_export.diagnose import synthetic_framing_report  # noqa: E402
+from model_export.diagnose import (  # noqa: E402
+    TRANSLATION_STARTS,
+    synthetic_framing_report,
+    synthetic_translation_response,
+)
 from tests.shared_data import LMO, needs_lmo  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
 
-def test_synthetic_framing_rows_cover_every_box():
+@pytest.fixture(scope="module")
+def runners():
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
     from service.estimators.cascade import MODEL_DIR
 
-    runners = OnnxRunners(load_manifest(MODEL_DIR), threads=2)
+    return OnnxRunners(load_manifest(MODEL_DIR), threads=2)
+
+
+def test_synthetic_framing_rows_cover_every_box(runners):
     rows = synthetic_framing_report(runners, 1, 3, synth={"detector_session_bg": 1.0})
     assert [r["box"] for r in rows] == ["peak", "verified", "searched"]
     for r in rows:
@@ -28,6 +37,21 @@ def test_synthetic_framing_rows_cover_every_box():
         assert np.isfinite(r["median_centre_err_d"]) and r["median_abs_log2_size_err"] >= 0
     # the search starts from the checked peak and only moves it by small steps
     assert abs(rows[2]["median_centre_err_d"] - rows[1]["median_centre_err_d"]) < 0.3
+
+
+def test_synthetic_translation_undoes_depth_moves_on_renders_like_its_training(runners):
+    """On 3 held-out renders (nested overrides reach the support photos' config), stage 1
+    moves both depth-displaced starts back by more than half the move, with the right
+    sign on each query: the renders the refiner was trained on carry the depth cue that
+    LM-O's photos are measured against."""
+    rows = synthetic_translation_response(runners, 1, 3, synth={"support.clutter_prob": 0.0},
+                                          label="no support clutter")
+    assert [(r["start"], r["stage"]) for r in rows] == [
+        (name, s) for name, _, _ in TRANSLATION_STARTS for s in (1, 2, 3)]
+    assert all(r["n"] == 3 and r["object"] == "no support clutter" for r in rows)
+    for start in ("depth -0.15", "depth +0.15"):
+        (r,) = [r for r in rows if r["start"] == start and r["stage"] == 1]
+        assert r["right_sign"] == 1.0 and r["gain"] > 0.5
 
 
 @needs_lmo

@@ -1,26 +1,37 @@
 """`diagnose.translation_response`: the shipped refiner moves a true LM-O pose that was
 displaced in depth or sideways back towards the truth (hole puncher, 3 queries, 32 shots,
-onnxruntime sessions).  The full tables are in the README."""
+onnxruntime sessions); `diagnose.photo_edit_response` on the same queries.  The full tables
+are in the README."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
 
-from model_export.diagnose import TRANSLATION_STARTS, translation_response  # noqa: E402
+from model_export.diagnose import (  # noqa: E402
+    PHOTO_EDITS,
+    TRANSLATION_STARTS,
+    photo_edit_response,
+    translation_response,
+)
 from tests.shared_data import LMO, needs_lmo  # noqa: E402
 
 pytestmark = [pytest.mark.slow, needs_lmo]
 
 
 @pytest.fixture(scope="module")
-def rows():
+def runners():
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
     from service.estimators.cascade import MODEL_DIR
 
-    runners = OnnxRunners(load_manifest(MODEL_DIR), threads=2)
+    return OnnxRunners(load_manifest(MODEL_DIR), threads=2)
+
+
+@pytest.fixture(scope="module")
+def rows(runners):
     return translation_response(runners, str(LMO), [12], 32, 3)
 
 
@@ -50,3 +61,40 @@ def test_a_moved_start_is_moved_back(rows, start, stage, key, change, gain):
     r = _row(rows, start, stage)
     assert r["right_sign"] >= 2 / 3 and r["gain"] > gain
     assert r[key] / change > 1.0  # same sign as `change`, and larger
+
+
+def test_photo_edits_change_the_photo_as_named():
+    """Each edit keeps the image's shape and type and does what its name says, measured on
+    a textured test image: blur lowers the Laplacian's energy, sharpening raises it, noise
+    and contrast widen the spread of values, JPEG 30 changes pixels."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = cv2.resize(rng.integers(40, 215, (30, 40, 3)).astype(np.uint8), (160, 120),
+                     interpolation=cv2.INTER_LINEAR)
+    out = {name: edit(img, np.random.default_rng(1)) for name, edit in PHOTO_EDITS.items()}
+    assert all(o.shape == img.shape and o.dtype == np.uint8 for o in out.values())
+
+    def energy(x):
+        return float(cv2.Laplacian(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).astype(np.float32),
+                                   cv2.CV_32F).var())
+
+    assert np.array_equal(out["none"], img)
+    assert energy(out["blur 1 px"]) < 0.8 * energy(img) < energy(img) * 1.25 < energy(
+        out["sharpen"])
+    assert out["noise 8"].std() > img.std() and out["contrast 1.4"].std() > 1.2 * img.std()
+    assert np.abs(out["jpeg 30"].astype(int) - img).mean() > 0.5
+
+
+def test_photo_edit_none_is_the_true_start_of_the_translation_table(runners, rows):
+    """The unedited photo gives the translation table's drift from the true pose (the same
+    refinement, one candidate per batch instead of five: float32 rounding apart), and
+    every edit gets a row with finite changes."""
+    edits = photo_edit_response(runners, str(LMO), [12], 32, 3)
+    assert [r["edit"] for r in edits] == list(PHOTO_EDITS)
+    assert all(r["n"] == 3 and np.isfinite(r["median_depth_change_log2_last"]) for r in edits)
+    none = edits[0]
+    assert none["median_depth_change_log2_stage1"] == pytest.approx(
+        _row(rows, "true", 1)["median_depth_change_log2"], abs=1e-5)
+    assert none["median_depth_change_log2_last"] == pytest.approx(
+        _row(rows, "true", 3)["median_depth_change_log2"], abs=1e-5)

@@ -9,6 +9,7 @@ torch = pytest.importorskip("torch")
 
 
 def test_synthetic_overrides_are_checked_by_name():
+    from model_export.synth import SynthConfig
     from model_export.train.data import ModuleStream, parse_synth
 
     assert parse_synth("") == {}
@@ -20,7 +21,14 @@ def test_synthetic_overrides_are_checked_by_name():
     assert isinstance(busy["distractors"][0], int)
     sample = ModuleStream("detector", 0, synth=busy).gen(0)
     assert 4 <= sample.n_distractors <= 7 and len(sample.distractor_boxes) == 7
-    for bad in ("mesh_probability=0.6", "mesh_prob", "plain_prob="):
+    nested = parse_synth("support.resolution=0.4:0.6,support.effects.blur_prob=1")
+    stream = ModuleStream("detector", 0, split="val", synth=nested)
+    assert stream.cfg.support.resolution == (0.4, 0.6) and stream.cfg.split == "val"
+    assert stream.cfg.support.effects.blur_prob == 1.0
+    assert stream.cfg.effects.blur_prob == SynthConfig().effects.blur_prob  # query's own
+    assert SynthConfig().support.resolution != (0.4, 0.6)  # the default was not touched
+    for bad in ("mesh_probability=0.6", "mesh_prob", "plain_prob=", "support=1",
+                "support.distance.x=1", "effects.blur=1"):
         with pytest.raises(ValueError, match="SynthConfig field"):
             parse_synth(bad)
 
