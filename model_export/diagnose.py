@@ -320,6 +320,11 @@ TRANSLATION_STARTS = (("true", 0.0, 0.0), ("depth -0.15", -0.15, 0.0),
                       ("depth +0.15", 0.15, 0.0), ("x -0.2", 0.0, -0.2), ("x +0.2", 0.0, 0.2))
 
 
+def _log2_depth_change(pose: np.ndarray, start: np.ndarray) -> float:
+    """How far `pose` moved from `start` along the ray, log2 of the distance ratio."""
+    return float(np.log2(np.linalg.norm(pose[:, 3]) / np.linalg.norm(start[:, 3])))
+
+
 def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
                        truth: np.ndarray, moves: dict) -> None:
     """Chain the `TRANSLATION_STARTS` built from the true pose `truth` (normalised frame)
@@ -337,8 +342,8 @@ def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.nda
     pipe.refine(prep, image, K, cands, len(pipe.runners.refiner_sizes))
     for (name, _, _), c, p in zip(TRANSLATION_STARTS, cands, starts, strict=True):
         moves.setdefault(name, []).append(
-            [(np.log2(np.linalg.norm(s[:, 3]) / np.linalg.norm(p[:, 3])),
-              (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3]) for s in c.stage_poses[1:]])
+            [(_log2_depth_change(s, p), (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3])
+             for s in c.stage_poses[1:]])
 
 
 def _translation_rows(obj, moves: dict) -> list[dict]:
@@ -394,17 +399,15 @@ def synthetic_translation_response(model, groups: int, per_group: int, seed: int
     return _translation_rows(label, moves)
 
 
-def _edit_sharpen(img: np.ndarray, rng) -> np.ndarray:
-    import cv2
-
-    soft = cv2.GaussianBlur(img, (0, 0), 1.0).astype(np.float32)
-    return np.clip(2.0 * img.astype(np.float32) - soft, 0, 255).astype(np.uint8)
-
-
 def _edit_blur(img: np.ndarray, rng) -> np.ndarray:
     import cv2
 
     return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def _edit_sharpen(img: np.ndarray, rng) -> np.ndarray:
+    soft = _edit_blur(img, rng).astype(np.float32)
+    return np.clip(2.0 * img.astype(np.float32) - soft, 0, 255).astype(np.uint8)
 
 
 def _edit_noise(img: np.ndarray, rng) -> np.ndarray:
@@ -412,10 +415,9 @@ def _edit_noise(img: np.ndarray, rng) -> np.ndarray:
 
 
 def _edit_jpeg(img: np.ndarray, rng) -> np.ndarray:
-    import cv2
+    from .synth.augment import jpeg
 
-    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 30])
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+    return jpeg(img, 30)
 
 
 def _edit_contrast(img: np.ndarray, rng) -> np.ndarray:
@@ -447,8 +449,7 @@ def photo_edit_response(model, root: str, objects, shots: int, limit: int,
                 c = Candidate(-1, 0.0, float("nan"), truth, [truth])
                 pipe.refine(prep, edit(image, np.random.default_rng(q.image_id)), q.K, [c],
                             len(pipe.runners.refiner_sizes))
-                change[name].append([np.log2(np.linalg.norm(p[:, 3]) / np.linalg.norm(
-                    truth[:, 3])) for p in c.stage_poses[1:]])
+                change[name].append([_log2_depth_change(p, truth) for p in c.stage_poses[1:]])
         for name, m in change.items():
             m = np.asarray(m)
             rows.append({"object": obj, "edit": name, "n": len(m),

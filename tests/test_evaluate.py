@@ -84,6 +84,7 @@ def test_best_of_k_is_the_best_any_candidate_reaches():
     """Best of K: a query succeeds when any of its candidates does, with the smallest
     rotation error; a query without an answer counts as a miss."""
     from service.estimators.base import Candidate, PoseEstimate
+    from service.geometry import rot_z
 
     pts = np.random.default_rng(0).normal(0, 50, (200, 3))
     gt = np.hstack([np.eye(3), [[0.0], [0.0], [800.0]]])
@@ -91,7 +92,7 @@ def test_best_of_k_is_the_best_any_candidate_reaches():
     K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
     query = ev.EvalQuery("q", Path("q.png"), K, gt, np.array([200.0, 120, 440, 360]))
     turned = gt.copy()
-    turned[:, :3] = cv2_rodrigues([0.0, 0.0, np.radians(30.0)])
+    turned[:, :3] = rot_z(np.radians(30.0))
     far = gt.copy()
     far[2, 3] = 1000.0
     est = PoseEstimate(turned, 1.0, candidates=[Candidate(turned, 1.0), Candidate(far, 0.5),
@@ -107,12 +108,6 @@ def test_best_of_k_is_the_best_any_candidate_reaches():
     row = ev.summarise([e, missed], object=1, shots=16, estimator="x")
     assert row["add01"] == 0.0 and row["best_of_k_add01"] == 0.5
     assert row["best_of_k_rot_median_deg"] == math.inf  # the miss is inf, so is the median
-
-
-def cv2_rodrigues(rvec) -> np.ndarray:
-    import cv2
-
-    return cv2.Rodrigues(np.asarray(rvec, float))[0]
 
 
 @needs_lmo

@@ -28,6 +28,7 @@ from service.geometry import (
     rot_z,
     rotation_angle,
 )
+from tests.shared_data import LMO, needs_lmo
 
 SMALL = SynthConfig(group_size=4, detector_views=8, selector_views=12, refiner_support_views=12,
                     refiner_views=4)
@@ -253,16 +254,13 @@ def test_refiner_start_from_support_views():
     assert np.abs(compose(s.delta, s.pose_init) - s.pose_gt).max() < 1e-6
 
 
+@needs_lmo
 def test_named_targets_replace_only_the_target():
     """`SynthConfig.targets` (diagnostics) puts the named meshes in turn in the groups' scenes;
     the other objects of each scene are the ones the default draw gives."""
     from dataclasses import replace
 
-    from tests.shared_data import LMO
-
     can = f"ply:{LMO / 'models' / 'obj_000005.ply'}"
-    if not (LMO / "models" / "obj_000005.ply").exists():
-        pytest.skip("LM-O models not laid beside the checkout")
     named = make_generator("detector", 7, replace(SMALL, targets=(can, "hope:obj_000001")))
     plain = make_generator("detector", 7, SMALL)
     assert [named.group(g).target.id for g in range(3)] == [can, "hope:obj_000001", can]

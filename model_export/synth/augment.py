@@ -173,7 +173,11 @@ def camera_effects(rng: np.random.Generator, img: np.ndarray, cfg: EffectConfig 
         noisy += _noise_patch(rng, out.shape) * sigma
         out = np.clip(noisy, 0, 255).astype(np.uint8)
     if rng.random() < cfg.jpeg_prob:
-        q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
-        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+        out = jpeg(out, int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1)))
     return np.ascontiguousarray(out)
+
+
+def jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """uint8 RGB through a JPEG encode and decode at `quality`."""
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]

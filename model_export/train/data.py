@@ -117,23 +117,19 @@ def collate(items: list[dict]) -> dict:
     return {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 
-def _field_type(cls, path: str):
-    """The dataclass holding the last name of a dotted SynthConfig field path when that
-    name is a plain (non-config) field, else None."""
+def _is_plain_field(cls, path: str) -> bool:
+    """Whether a dotted field path of `cls` ends at a plain (non-config) field, each name
+    before it a nested config."""
     from dataclasses import MISSING, fields
 
-    names = path.split(".")
-    for i, name in enumerate(names):
+    *parents, leaf = path.split(".")
+    for name in parents:
         f = {f.name: f for f in fields(cls)}.get(name)
-        if f is None:
-            return None
-        nested = f.default_factory is not MISSING  # nested configs are default factories
-        if i == len(names) - 1:
-            return None if nested else cls
-        if not nested:
-            return None
+        if f is None or f.default_factory is MISSING:  # nested configs are default factories
+            return False
         cls = type(f.default_factory())
-    return None
+    f = {f.name: f for f in fields(cls)}.get(leaf)
+    return f is not None and f.default_factory is MISSING
 
 
 def parse_synth(spec: str | None) -> dict:
@@ -146,7 +142,7 @@ def parse_synth(spec: str | None) -> dict:
     out = {}
     for part in spec.split(","):
         key, _, value = part.partition("=")
-        if _field_type(SynthConfig, key) is None or not value:
+        if not _is_plain_field(SynthConfig, key) or not value:
             raise ValueError(f"synthetic-data override {part!r}: expected NAME=NUMBER or "
                              f"NAME=LO:HI with NAME a SynthConfig field (dotted for the "
                              f"support and effects configs)")
