@@ -406,8 +406,9 @@ def _edit_blur(img: np.ndarray, rng) -> np.ndarray:
 
 
 def _edit_sharpen(img: np.ndarray, rng) -> np.ndarray:
-    soft = _edit_blur(img, rng).astype(np.float32)
-    return np.clip(2.0 * img.astype(np.float32) - soft, 0, 255).astype(np.uint8)
+    from .synth.augment import unsharp
+
+    return unsharp(img, 1.0, 1.0)
 
 
 def _edit_noise(img: np.ndarray, rng) -> np.ndarray:
@@ -429,6 +430,57 @@ PHOTO_EDITS = {"none": lambda img, rng: img, "blur 1 px": _edit_blur, "sharpen":
                "noise 8": _edit_noise, "jpeg 30": _edit_jpeg, "contrast 1.4": _edit_contrast}
 
 
+def _true_pose_drift(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
+                     truth: np.ndarray) -> list[float]:
+    """The true pose (normalised frame) chained through every stage: each stage's log2
+    depth change from it."""
+    from service.cascade.pipeline import Candidate
+
+    c = Candidate(-1, 0.0, float("nan"), truth, [truth])
+    pipe.refine(prep, image, K, [c], len(pipe.runners.refiner_sizes))
+    return [_log2_depth_change(p, truth) for p in c.stage_poses[1:]]
+
+
+# visible-fraction bands (BOP visib_fract) of the drift table, [lo, hi)
+VISIBILITY_BANDS = ((0.0, 0.5), (0.5, 0.8), (0.8, 1.01))
+
+
+def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Spearman's rank correlation (ranks by order; LM-O's visible fractions rarely tie)."""
+    if len(a) < 3:
+        return None
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def drift_by_visibility(model, root: str, objects, shots: int, limit: int, skip: int = 0,
+                        bands=VISIBILITY_BANDS) -> list[dict]:
+    """The depth drift from the true LM-O pose split by how much of the object is visible
+    (`visib_fract`): a refiner that reads a partly hidden object as a smaller one pushes
+    it further the more is hidden.  Per object and band (and over all queries), the median
+    log2 drift after stage 1 and after the last stage; over all, also the rank correlation
+    of the visible fraction with the stage-1 drift."""
+    rows = []
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
+        frame = task.support.frame
+        vis = np.array([q.visib_fract for q in task.queries])
+        drift = np.array([_true_pose_drift(pipe, prep, q.read_image(), q.K,
+                                           frame.normalise_pose(q.pose))
+                          for q in task.queries])
+        for band, sel in [(f"{lo:.1f}-{min(hi, 1.0):.1f}", (vis >= lo) & (vis < hi))
+                          for lo, hi in bands] + [("all", np.ones(len(vis), bool))]:
+            d = drift[sel]
+            rows.append({"object": obj, "visible": band, "n": int(sel.sum()),
+                         "median_visible": float(np.median(vis[sel])) if len(d) else None,
+                         "median_depth_change_log2_stage1":
+                             float(np.median(d[:, 0])) if len(d) else None,
+                         "median_depth_change_log2_last":
+                             float(np.median(d[:, -1])) if len(d) else None,
+                         "rank_corr_stage1":
+                             _rank_correlation(vis, drift[:, 0]) if band == "all" else None})
+    return rows
+
+
 def photo_edit_response(model, root: str, objects, shots: int, limit: int,
                         skip: int = 0) -> list[dict]:
     """How far the refiner moves the true LM-O pose in depth when the query photo is edited
@@ -436,8 +488,6 @@ def photo_edit_response(model, root: str, objects, shots: int, limit: int,
     a depth output that follows image quality reads it as a depth cue.  Per object and
     edit, the median log2 depth change from the true pose after stage 1 and after the last
     stage.  `model` is a `Cas6D` or a set of runners."""
-    from service.cascade.pipeline import Candidate
-
     rows = []
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
         frame = task.support.frame
@@ -446,10 +496,8 @@ def photo_edit_response(model, root: str, objects, shots: int, limit: int,
             truth = frame.normalise_pose(q.pose)
             image = q.read_image()
             for name, edit in PHOTO_EDITS.items():
-                c = Candidate(-1, 0.0, float("nan"), truth, [truth])
-                pipe.refine(prep, edit(image, np.random.default_rng(q.image_id)), q.K, [c],
-                            len(pipe.runners.refiner_sizes))
-                change[name].append([_log2_depth_change(p, truth) for p in c.stage_poses[1:]])
+                change[name].append(_true_pose_drift(
+                    pipe, prep, edit(image, np.random.default_rng(q.image_id)), q.K, truth))
         for name, m in change.items():
             m = np.asarray(m)
             rows.append({"object": obj, "edit": name, "n": len(m),
@@ -504,6 +552,9 @@ def main(argv=None) -> None:
     ap.add_argument("--photo-edits", action="store_true",
                     help="also the depth change from the true LM-O pose with the query photo "
                          "blurred, sharpened, noised, JPEG-compressed or contrast-stretched")
+    ap.add_argument("--drift-by-visibility", action="store_true",
+                    help="also the depth drift from the true LM-O pose per visible-fraction "
+                         "band (visib_fract), and its rank correlation with the visible share")
     ap.add_argument("--synthetic-translation", type=int, default=0, metavar="GROUPS",
                     help="also the translation table on this many held-out synthetic objects "
                          "(--per-group queries each), once per --synth-translation setting")
@@ -605,12 +656,27 @@ def main(argv=None) -> None:
                   "after the last stage"],
                  [[r["object"], r["edit"], r["n"], f"{r['median_depth_change_log2_stage1']:+.3f}",
                    f"{r['median_depth_change_log2_last']:+.3f}"] for r in edits])
+    vis = drift_by_visibility(lmo_model, args.lmo, objects, args.shots, args.limit,
+                              args.skip) if args.drift_by_visibility else []
+
+    def _signed(x):
+        return "-" if x is None else f"{x:+.3f}"
+
+    _print_table(["object", "visible", "n", "median visible", "median depth change (log2), "
+                  "stage 1", "after the last stage", "rank corr. visible / stage 1"],
+                 [[r["object"], r["visible"], r["n"],
+                   "-" if r["median_visible"] is None else f"{r['median_visible']:.2f}",
+                   _signed(r["median_depth_change_log2_stage1"]),
+                   _signed(r["median_depth_change_log2_last"]),
+                   "-" if r["rank_corr_stage1"] is None else f"{r['rank_corr_stage1']:+.2f}"]
+                  for r in vis])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
                        "detector": det, "selector": sel, "framing": frame,
-                       "translation": trans, "photo_edits": edits}, f, indent=1)
+                       "translation": trans, "photo_edits": edits,
+                       "drift_by_visibility": vis}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -97,8 +97,34 @@ def test_rotation_only_stage_turns_the_pose_and_keeps_its_position(lmo_query):
                                                                        strict=True)) > 1e-3
 
 
-def test_bad_rotation_only_stages_are_refused():
+def test_fixed_depth_stage_keeps_the_distance_and_moves_the_rest(lmo_query):
+    """fixed_depth_stages=[1]: stage 1's log2 scale output is not applied.  From the same
+    starts, the rotations are the full stage's, each pose keeps its start's distance from
+    the camera and lies on the ray through the full stage's image position."""
+    from service.cascade import CascadeConfig, CascadePipeline
+
+    support, image, K = lmo_query
+    est = _build(support, init="template")
+    first = est.initialiser.estimate(image, K)
+    frame = est.prepared.frame
+    starts = np.stack([frame.normalise_pose(c.pose) for c in first.candidates])
+    runs = {}
+    for fixed in ((), (1,)):
+        pipe = CascadePipeline(est.runners, CascadeConfig(fixed_depth_stages=fixed,
+                                                          rank="initial"))
+        runs[fixed] = pipe.run(est.prepared, image, K, stages=1, prior_pose=starts)["candidates"]
+    for full, kept, start in zip(runs[()], runs[(1,)], starts, strict=True):
+        np.testing.assert_allclose(kept.pose[:, :3], full.pose[:, :3], atol=1e-9)
+        t_full, t_kept = full.pose[:, 3], kept.pose[:, 3]
+        assert np.linalg.norm(t_kept) == pytest.approx(np.linalg.norm(start[:, 3]), rel=1e-9)
+        np.testing.assert_allclose(t_kept / np.linalg.norm(t_kept),
+                                   t_full / np.linalg.norm(t_full), atol=1e-9)
+        assert abs(np.linalg.norm(t_full) / np.linalg.norm(start[:, 3]) - 1) > 1e-4
+
+
+@pytest.mark.parametrize("name", ["rotation_only_stages", "fixed_depth_stages"])
+def test_bad_stage_lists_are_refused(name):
     from service.cascade import CascadeConfig
 
-    with pytest.raises(ValueError, match="option rotation_only_stages"):
-        CascadeConfig(rotation_only_stages=(0,))
+    with pytest.raises(ValueError, match=f"option {name}"):
+        CascadeConfig(**{name: (0,)})

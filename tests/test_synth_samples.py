@@ -268,3 +268,49 @@ def test_named_targets_replace_only_the_target():
         assert [o.id for o in named.group(g).others] == [o.id for o in plain.group(g).others]
     sample = named(0)
     assert sample.object_id == can and sample.mask.any()
+
+
+def test_refiner_scale_from_crop_decouples_crop_scale_from_its_error():
+    """`refiner_scale_from_crop`: the crop's scale stays inside `query_scale_log2` and its
+    error inside ±`refiner_scale_log2` (the default perturbs a true scale drawn in the range,
+    so the crop's scale can leave it by the error)."""
+    from dataclasses import replace
+
+    cfg = replace(SMALL, refiner_scale_from_crop=True, query_scale_log2=(-0.2, 0.2),
+                  refiner_scale_log2=0.3)
+    crop, err = [], []
+    for i in range(12):
+        s = make_generator("refiner", 3, cfg)(i)
+        sp = apparent_scale(s.K_image, s.pose_init_image)
+        crop.append(np.log2(sp))
+        err.append(np.log2(sp / apparent_scale(s.K_image, s.pose_gt_image)))
+        assert np.abs(compose(s.delta, s.pose_init) - s.pose_gt).max() < 1e-6
+    crop, err = np.array(crop), np.array(err)
+    assert np.all(np.abs(crop) <= 0.2 + 1e-6)
+    assert np.all(np.abs(err) <= 0.3 + 1e-6) and err.std() > 0.05
+    # the true scale leaves the range where the error is large
+    assert np.abs(crop - err).max() > 0.25
+
+
+def test_crop_effects_change_only_the_query_crop():
+    """`crop_effects` runs camera effects on the selector/refiner query crop at crop size: with
+    blur always on, the same sample is the same scene, softer (less Laplacian energy), with
+    the same pose and supports; the default (`EffectConfig.none`) draws nothing."""
+    from dataclasses import replace
+
+    import cv2
+
+    from model_export.synth.augment import EffectConfig
+
+    assert not EffectConfig.none().active and EffectConfig().active
+    soft = replace(SMALL, crop_effects=replace(EffectConfig.none(), blur_prob=1.0,
+                                               blur_sigma=(2.0, 2.0)))
+    a, b = make_generator("refiner", 5, SMALL)(1), make_generator("refiner", 5, soft)(1)
+    assert np.array_equal(a.pose_gt, b.pose_gt) and np.array_equal(a.query_mask, b.query_mask)
+    assert np.array_equal(a.support.images, b.support.images)
+
+    def energy(img):
+        return cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var()
+
+    assert energy(b.query) < 0.5 * energy(a.query)
+    assert np.abs(b.query.astype(int) - cv2.GaussianBlur(a.query, (0, 0), 2.0)).max() <= 1

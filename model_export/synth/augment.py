@@ -84,11 +84,24 @@ class EffectConfig:
     jitter_prob: float = 0.7
     jpeg_prob: float = 0.6
     jpeg_quality: tuple = (45, 95)
+    sharpen_prob: float = 0.0  # unsharp mask (sigma 1 px) after the blur
+    sharpen_amount: tuple = (0.3, 1.0)
 
     @staticmethod
     def mild() -> EffectConfig:
         """Support photos: cleaner captures."""
         return EffectConfig(0.2, (0.2, 0.8), 0.03, 0.6, (0.002, 0.012), 0.3, 0.6, (70, 95))
+
+    @staticmethod
+    def none() -> EffectConfig:
+        """No effect at all (`active` is False): the default of optional extra passes."""
+        return EffectConfig(0.0, (0.3, 1.1), 0.0, 0.0, (0.002, 0.03), 0.0, 0.0, (45, 95))
+
+    @property
+    def active(self) -> bool:
+        """Whether any effect can fire (an inactive config draws nothing from the rng)."""
+        return any(p > 0 for p in (self.blur_prob, self.motion_prob, self.noise_prob,
+                                   self.jitter_prob, self.jpeg_prob, self.sharpen_prob))
 
 
 _NOISE_BANK: np.ndarray | None = None
@@ -167,6 +180,8 @@ def camera_effects(rng: np.random.Generator, img: np.ndarray, cfg: EffectConfig 
         out = cv2.GaussianBlur(out, (0, 0), rng.uniform(*cfg.blur_sigma))
     if rng.random() < cfg.motion_prob:
         out = cv2.filter2D(out, -1, motion_kernel(rng, rng.uniform(2, 6)))
+    if cfg.sharpen_prob > 0 and rng.random() < cfg.sharpen_prob:
+        out = unsharp(out, 1.0, rng.uniform(*cfg.sharpen_amount))
     if rng.random() < cfg.noise_prob:
         sigma = rng.uniform(*cfg.noise_sigma) * 255
         noisy = out.astype(np.float32)
@@ -175,6 +190,13 @@ def camera_effects(rng: np.random.Generator, img: np.ndarray, cfg: EffectConfig 
     if rng.random() < cfg.jpeg_prob:
         out = jpeg(out, int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1)))
     return np.ascontiguousarray(out)
+
+
+def unsharp(img: np.ndarray, sigma: float, amount: float) -> np.ndarray:
+    """uint8 RGB sharpened by an unsharp mask: img + amount · (img − Gaussian blur of img)."""
+    soft = cv2.GaussianBlur(img, (0, 0), sigma).astype(np.float32)
+    out = img.astype(np.float32) * (1.0 + amount) - soft * amount
+    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def jpeg(img: np.ndarray, quality: int) -> np.ndarray:

@@ -45,7 +45,7 @@ from service.geometry import (
     transform_points,
 )
 
-from .augment import CameraStyle, EffectConfig, random_lights
+from .augment import CameraStyle, EffectConfig, camera_effects, random_lights
 from .objects import ObjectLibrary, SynthObject, recolor
 from .render import Lights
 from .scene import (
@@ -100,7 +100,16 @@ class SynthConfig:
     refiner_crop_up: bool = False  # True: query crop turned so the object's up points up
     query_roll_deg: float = 30.0  # selector/refiner query in-plane roll range
     emulate_resolution: bool = True  # small objects: render the crop at source resolution
+    # refiner: draw the crop's scale over query_scale_log2 and the true scale from it, so the
+    # crop's resolution (blur of the low-resolution emulation) says nothing about the scale
+    # error; False draws the true scale and perturbs it (near the range's ends, a sharp or a
+    # soft crop then tells which way the object's depth is off)
+    refiner_scale_from_crop: bool = False
     effects: EffectConfig = field(default_factory=EffectConfig)
+    # selector/refiner query crops: camera effects again at crop resolution, after the
+    # low-resolution emulation, so blur, noise, JPEG and sharpening vary independently of
+    # the source's scale (default: none, and no draws)
+    crop_effects: EffectConfig = field(default_factory=EffectConfig.none)
     support: SupportConfig = field(default_factory=SupportConfig)
     # diagnostics: the target object of group g is targets[g % len] (mesh ids, e.g.
     # "ply:<path>") instead of a draw from the split; the rest of each scene is unchanged.
@@ -354,6 +363,8 @@ class _Generator:
             if full is None:
                 from .render import silhouette
                 full = silhouette(w_full.K, (size, size), lay.instances[0])
+        if cfg.crop_effects.active:
+            img = camera_effects(rng, img, cfg.crop_effects)
         mask = ids == 0
         return CropRender(img, mask, full, min(float(mask.sum()) / max(float(full.sum()), 1), 1))
 
@@ -461,11 +472,13 @@ class RefinerGenerator(_Generator):
     def n_support(self) -> int:
         return self.cfg.refiner_support_views
 
-    def perturb(self, rng, K: np.ndarray, pose: np.ndarray, grp: _Group):
+    def perturb(self, rng, K: np.ndarray, pose: np.ndarray, grp: _Group,
+                scale_log2: float | None = None):
         """Perturbed pose = `initial_pose` from a start view drawn among the `refiner_nearest`
         views nearest to the true viewpoint, from a dense view set (`refiner_start="dense"`,
         as Gen6D draws it from its whole reference database) or from the support set
-        (`"support"`), plus in-plane, scale and centre noise.
+        (`"support"`), plus in-plane, scale and centre noise (`scale_log2`: the scale's
+        log2 error, drawn here when None).
         Returns (pose_init, start_view index, start view crop pose)."""
         cfg = self.cfg
         up = grp.target.up
@@ -490,7 +503,9 @@ class RefinerGenerator(_Generator):
         theta = inplane_angle(w.pose_to_crop(pose)[:, :3], start_pose[:, :3])
         c = w.K[:2, 2] + rng.normal(0, cfg.refiner_offset_px, 2)
         uv_p = w.to_source_pixels(c[None])[0]
-        s_p = s * 2.0 ** rng.uniform(-cfg.refiner_scale_log2, cfg.refiner_scale_log2)
+        if scale_log2 is None:
+            scale_log2 = rng.uniform(-cfg.refiner_scale_log2, cfg.refiner_scale_log2)
+        s_p = s * 2.0 ** scale_log2
         th_p = theta + np.radians(rng.uniform(-cfg.refiner_inplane_deg, cfg.refiner_inplane_deg))
         return initial_pose(K, uv_p, s_p, start_pose, start_K, th_p), j, start_pose
 
@@ -499,9 +514,13 @@ class RefinerGenerator(_Generator):
         sup = grp.support
         K = self._query_camera(rng)
         s_img = 2.0 ** rng.uniform(*cfg.query_scale_log2)
+        err = None
+        if cfg.refiner_scale_from_crop:  # s_img is the crop's scale; the truth is off by err
+            err = rng.uniform(-cfg.refiner_scale_log2, cfg.refiner_scale_log2)
+            s_img *= 2.0 ** -err
         roll = np.radians(rng.uniform(-cfg.query_roll_deg, cfg.query_roll_deg))
         pose = self._query_pose(rng, K, grp, s_img, roll)
-        pose_p, j, _ = self.perturb(rng, K, pose, grp)
+        pose_p, j, _ = self.perturb(rng, K, pose, grp, err)
         up = grp.target.up if cfg.refiner_crop_up else None
         w = object_crop(K, pose_p, up=up)
         w_low = self._low_res(lambda r: object_crop(K, pose_p, up=up, size=r),

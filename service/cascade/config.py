@@ -30,6 +30,10 @@ class CascadeConfig:
     # [1] from the template poses (init="template") scored better on three of the four
     # held-out LM-O figures (README, "Stage 1 from the template poses")
     rotation_only_stages: tuple[int, ...] = ()
+    # refiner stages whose log2 scale output is not applied: they turn the pose and move it
+    # in the image plane, and keep its depth (from the true LM-O pose the refiner's depth
+    # drifts further by 3-13 %: README, "The refiner's translation on LM-O")
+    fixed_depth_stages: tuple[int, ...] = ()
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
     # in the order the candidates came in, the selector's score or the initialiser's own
@@ -75,9 +79,10 @@ class CascadeConfig:
             if len(r) != 2 or not all(np.isfinite(r)) or min(r) < 0:
                 raise ValueError(f"option box_search: each round is [centre step, log2 scale "
                                  f"step], both >= 0; got {list(r)!r}")
-        if any(int(s) != s or s < 1 for s in self.rotation_only_stages):
-            raise ValueError(f"option rotation_only_stages: stage numbers from 1, got "
-                             f"{list(self.rotation_only_stages)!r}")
+        for name in ("rotation_only_stages", "fixed_depth_stages"):
+            stages = getattr(self, name)
+            if any(int(s) != s or s < 1 for s in stages):
+                raise ValueError(f"option {name}: stage numbers from 1, got {list(stages)!r}")
         if self.appearance_views < 1:
             raise ValueError(f"option appearance_views must be >= 1, got "
                              f"{self.appearance_views!r}")

@@ -366,6 +366,8 @@ class CascadePipeline:
             residual, _, conf = self.runners.refine(s, q_maps[s], sm, *stack_grids(inputs))
             if s + 1 in self.cfg.rotation_only_stages:
                 residual = residual * np.array([1, 1, 1, 0, 0, 0], residual.dtype)
+            if s + 1 in self.cfg.fixed_depth_stages:
+                residual = residual * np.array([1, 1, 1, 1, 1, 0], residual.dtype)
             for i, x in enumerate(inputs):
                 poses[i] = x.apply(residual[i])
                 cands[i].pose = q_warps[i].pose_from_crop(poses[i])

@@ -54,6 +54,8 @@ class CascadeEstimator(Estimator):
             consensus_deg=float(extra.get("consensus_deg", base.consensus_deg)),
             rotation_only_stages=tuple(int(v) for v in extra.get(
                 "rotation_only_stages", base.rotation_only_stages)),
+            fixed_depth_stages=tuple(int(v) for v in extra.get(
+                "fixed_depth_stages", base.fixed_depth_stages)),
             appearance_views=int(extra.get("appearance_views", base.appearance_views)),
             consensus_weights=str(extra.get("consensus_weights", base.consensus_weights)),
             box_search=tuple(tuple(float(v) for v in r)

@@ -13,6 +13,8 @@ pytest.importorskip("torch")
 from model_export.diagnose import (  # noqa: E402
     PHOTO_EDITS,
     TRANSLATION_STARTS,
+    _rank_correlation,
+    drift_by_visibility,
     photo_edit_response,
     translation_response,
 )
@@ -98,3 +100,26 @@ def test_photo_edit_none_is_the_true_start_of_the_translation_table(runners, row
         _row(rows, "true", 1)["median_depth_change_log2"], abs=1e-5)
     assert none["median_depth_change_log2_last"] == pytest.approx(
         _row(rows, "true", 3)["median_depth_change_log2"], abs=1e-5)
+
+
+def test_drift_by_visibility_bands_partition_the_true_start(runners, rows):
+    """The visibility table's bands hold every query once, and over all queries its drift is
+    the translation table's drift from the true pose (the same refinement)."""
+    vis = drift_by_visibility(runners, str(LMO), [12], 32, 3)
+    bands, total = vis[:-1], vis[-1]
+    assert total["visible"] == "all" and total["n"] == 3
+    assert sum(r["n"] for r in bands) == 3
+    assert all(r["rank_corr_stage1"] is None for r in bands)
+    assert total["median_depth_change_log2_stage1"] == pytest.approx(
+        _row(rows, "true", 1)["median_depth_change_log2"], abs=1e-5)
+    assert total["median_depth_change_log2_last"] == pytest.approx(
+        _row(rows, "true", 3)["median_depth_change_log2"], abs=1e-5)
+
+
+def test_rank_correlation_by_hand():
+    a = np.array([0.1, 0.4, 0.2, 0.9])
+    assert _rank_correlation(a, 2 * a + 1) == pytest.approx(1.0)
+    assert _rank_correlation(a, -a ** 3) == pytest.approx(-1.0)
+    # ranks 0 2 1 3 against 0 1 3 2: 1 - 6 * (0 + 1 + 4 + 1) / (4 * 15) = 0.4
+    assert _rank_correlation(a, np.array([1.0, 2.0, 4.0, 3.0])) == pytest.approx(0.4)
+    assert _rank_correlation(a[:2], a[:2]) is None
