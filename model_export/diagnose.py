@@ -399,6 +399,101 @@ def synthetic_translation_response(model, groups: int, per_group: int, seed: int
     return _translation_rows(label, moves)
 
 
+def _render_over(image: np.ndarray, K: np.ndarray, pose: np.ndarray, mesh) -> np.ndarray:
+    """The photo with the object painted over by a render of its mesh at its annotated pose
+    (mesh and pose in the dataset's units; soft light from the camera, no camera effects)."""
+    from .synth.augment import composite
+    from .synth.render import Instance, Lights, render, union_box
+
+    H, W = image.shape[:2]
+    lights = Lights(np.full(3, 0.55), np.array([[0.0, -0.3, -1.0]]), np.full((1, 3), 0.5))
+    r = render(K, (W, H), [Instance(mesh, np.asarray(pose, float))], lights)
+    return composite(r.rgb, r.ids, image, bbox=union_box(r.bboxes))
+
+
+def _outside_box_grey(image: np.ndarray, K: np.ndarray, pose: np.ndarray, obj) -> np.ndarray:
+    """The photo with everything outside the convex hull of the object's projected extent
+    box (BOP `box_center`/`box_size`, the extent a user uploads) set to mid-grey."""
+    import itertools
+
+    import cv2
+
+    from service.geometry import project_points
+
+    half = np.asarray(obj.box_size, float) / 2
+    corners = np.array([np.asarray(obj.box_center, float) + half * np.array(sgn)
+                        for sgn in itertools.product((-1, 1), repeat=3)])
+    uv = project_points(np.asarray(K, float), np.asarray(pose, float), corners)
+    keep = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillConvexPoly(keep, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    out = np.full_like(image, 128)
+    out[keep > 0] = image[keep > 0]
+    return out
+
+
+# which photos the rendered-object table paints over: the supports, the queries, or both;
+# "grey" also replaces everything around the object by mid-grey (no surroundings), "boxed"
+# greys the support photos outside the object's projected extent box (nothing rendered),
+# "query boxed" the query photo outside it at the true pose (so only the true start's rows
+# are what a pipeline boxing the query at its current pose would see)
+RENDERED_SIDES = {"photos": (), "rendered supports": ("support",),
+                  "rendered queries": ("query",), "both rendered": ("support", "query"),
+                  "both rendered on grey": ("support", "query", "grey"),
+                  "supports boxed": ("boxed",), "both boxed": ("boxed", "query boxed")}
+
+
+def rendered_object_translation(model, root: str, objects, shots: int, limit: int,
+                                skip: int = 0, sides=tuple(RENDERED_SIDES)) -> list[dict]:
+    """The LM-O translation table with the object in the support photos, the query photos
+    or both replaced by a render of its mesh at the annotated pose (`_render_over`):
+    everything else in the photos (background, occluders, camera) stays.  A push that
+    goes with rendered supports comes from the support side, one that goes with rendered
+    queries from the query side; on grey, the photos' surroundings are gone too.  Rows as
+    `translation_response`'s, `object` labelled "<id> <side>"."""
+    from service.datasets.bop import support_manifest
+    from service.support import support_set_from_manifest
+
+    from .synth.loaders import load_ply
+
+    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
+    cfg = CascadeConfig()
+    pipe = CascadePipeline(runners, cfg)
+    rows = []
+    for obj in objects:
+        task = prepare_task(root, 2, obj, shots, limit=limit or None, skip=skip)
+        mesh = load_ply(f"{root}/models/obj_{obj:06d}.ply")
+        frame = task.support.frame
+        for side in sides:
+            painted = RENDERED_SIDES[side]
+
+            def photo(a, painted=painted):
+                image = a.read_image()
+                return np.full_like(image, 128) if "grey" in painted else image
+
+            support = task.support
+            if "boxed" in painted:
+                support = support_set_from_manifest(
+                    support_manifest(task.obj, task.support_annotations),
+                    {a.name: _outside_box_grey(a.read_image(), a.K, a.pose, task.obj)
+                     for a in task.support_annotations})
+            if "support" in painted:
+                support = support_set_from_manifest(
+                    support_manifest(task.obj, task.support_annotations),
+                    {a.name: _render_over(photo(a), a.K, a.pose, mesh)
+                     for a in task.support_annotations})
+            prep = prepare_support(support, runners, cfg)
+            moves: dict[str, list] = {}
+            for q in task.queries:
+                image = photo(q)
+                if "query boxed" in painted:
+                    image = _outside_box_grey(image, q.K, q.pose, task.obj)
+                if "query" in painted:
+                    image = _render_over(image, q.K, q.pose, mesh)
+                _translation_moves(pipe, prep, image, q.K, frame.normalise_pose(q.pose), moves)
+            rows += _translation_rows(f"{obj} {side}", moves)
+    return rows
+
+
 def _edit_blur(img: np.ndarray, rng) -> np.ndarray:
     import cv2
 
@@ -552,6 +647,12 @@ def main(argv=None) -> None:
     ap.add_argument("--photo-edits", action="store_true",
                     help="also the depth change from the true LM-O pose with the query photo "
                          "blurred, sharpened, noised, JPEG-compressed or contrast-stretched")
+    ap.add_argument("--rendered-object", action="store_true",
+                    help="also the translation table with the object in the support and/or "
+                         "query photos replaced by a render of its LM-O mesh at its pose")
+    ap.add_argument("--rendered-sides", default=",".join(RENDERED_SIDES),
+                    help=f"comma-separated sides of the rendered-object table, of: "
+                         f"{', '.join(RENDERED_SIDES)}")
     ap.add_argument("--drift-by-visibility", action="store_true",
                     help="also the depth drift from the true LM-O pose per visible-fraction "
                          "band (visib_fract), and its rank correlation with the visible share")
@@ -644,6 +745,13 @@ def main(argv=None) -> None:
             trans += synthetic_translation_response(
                 lmo_model, args.synthetic_translation, args.per_group, synth=synth,
                 label=f"synthetic {spec or 'defaults'}")
+    if args.rendered_object:
+        sides = tuple(args.rendered_sides.split(","))
+        unknown = [x for x in sides if x not in RENDERED_SIDES]
+        if unknown:
+            ap.error(f"--rendered-sides: unknown {unknown}; choose from {list(RENDERED_SIDES)}")
+        trans += rendered_object_translation(lmo_model, args.lmo, objects, args.shots,
+                                             args.limit, args.skip, sides)
     _print_table(["object", "start", "stage", "n", "median depth change (log2)",
                   "median x change (radii)", "right sign %", "median correction / move"],
                  [[r["object"], r["start"], r["stage"], r["n"],

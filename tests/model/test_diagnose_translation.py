@@ -13,9 +13,12 @@ pytest.importorskip("torch")
 from model_export.diagnose import (  # noqa: E402
     PHOTO_EDITS,
     TRANSLATION_STARTS,
+    _outside_box_grey,
     _rank_correlation,
+    _render_over,
     drift_by_visibility,
     photo_edit_response,
+    rendered_object_translation,
     translation_response,
 )
 from tests.shared_data import LMO, needs_lmo  # noqa: E402
@@ -123,3 +126,47 @@ def test_rank_correlation_by_hand():
     # ranks 0 2 1 3 against 0 1 3 2: 1 - 6 * (0 + 1 + 4 + 1) / (4 * 15) = 0.4
     assert _rank_correlation(a, np.array([1.0, 2.0, 4.0, 3.0])) == pytest.approx(0.4)
     assert _rank_correlation(a[:2], a[:2]) is None
+
+
+def test_render_over_paints_the_object_where_it_is_annotated():
+    """The can's mesh rendered at a query's annotated pose covers the BOP box of the whole
+    object (`bbox_obj`) to within 2 px, and nothing outside it changes."""
+    from model_export.synth.loaders import load_ply
+    from service.datasets.bop import prepare_task
+
+    q = prepare_task(str(LMO), 2, 5, 16, limit=1).queries[0]
+    image = q.read_image()
+    out = _render_over(image, q.K, q.pose, load_ply(LMO / "models" / "obj_000005.ply"))
+    ys, xs = np.nonzero(np.abs(out.astype(int) - image).sum(-1) > 0)
+    box = np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+    np.testing.assert_allclose(box, q.bbox_obj, atol=2)
+
+
+def test_rendered_supports_give_a_table_like_the_photos(runners, rows):
+    """With the supports' object rendered, the table has the same starts and stages, and a
+    depth move is still undone with the right sign at stage 1."""
+    out = rendered_object_translation(runners, str(LMO), [12], 32, 3,
+                                      sides=("rendered supports",))
+    assert [(r["start"], r["stage"]) for r in out] == [(r["start"], r["stage"]) for r in rows]
+    assert all(r["object"] == "12 rendered supports" and r["n"] == 3 for r in out)
+    (near,) = [r for r in out if r["start"] == "depth -0.15" and r["stage"] == 1]
+    assert near["median_depth_change_log2"] > 0 and near["right_sign"] >= 2 / 3
+
+
+def test_outside_box_grey_keeps_the_projected_extent_box():
+    """Greying outside the projected extent box keeps every projected vertex of the mesh
+    (which lies inside its extent box) and greys the image's far corners."""
+    from model_export.synth.loaders import load_ply
+    from service.datasets.bop import prepare_task
+    from service.geometry import project_points
+
+    task = prepare_task(str(LMO), 2, 5, 16, limit=1)
+    q = task.queries[0]
+    image = q.read_image()
+    out = _outside_box_grey(image, q.K, q.pose, task.obj)
+    grey = np.all(out == 128, axis=-1)
+    kept = ~grey | np.all(image == 128, axis=-1)
+    uv = np.round(project_points(q.K, q.pose, load_ply(LMO / "models" / "obj_000005.ply")
+                                 .vertices)).astype(int)
+    assert kept[uv[:, 1], uv[:, 0]].mean() > 0.99
+    assert grey[0, 0] and grey[-1, -1] and grey.mean() > 0.5
