@@ -32,7 +32,10 @@ class CascadeConfig:
     rotation_only_stages: tuple[int, ...] = ()
     # refiner stages whose log2 scale output is not applied: they turn the pose and move it
     # in the image plane, and keep its depth (from the true LM-O pose the refiner's depth
-    # drifts further by 3-13 %: README, "The refiner's translation on LM-O")
+    # drifts further by 3-13 %: README, "The refiner's translation on LM-O"); [2, 3] with
+    # rotation_only_stages=[1] from the template poses scored lower on all four first-50
+    # LM-O figures (README, "Stage 1 from the template poses"), so the template's box depth
+    # is worse than the refiner's
     fixed_depth_stages: tuple[int, ...] = ()
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
