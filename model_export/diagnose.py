@@ -128,17 +128,22 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             "max_target_error": float(np.abs(np.abs(true) - turn).max())}
 
 
+def _pipeline(model) -> tuple:
+    """(runners, pipeline with the default settings): torch runners for a `Cas6D` model,
+    or the runners given (e.g. the shipped onnxruntime sessions)."""
+    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
+    return runners, CascadePipeline(runners, CascadeConfig())
+
+
 def _lmo_objects(model, root: str, objects, shots: int, limit: int, skip: int = 0):
     """(object id, task, prepared support, pipeline) per LM-O object, on torch runners for a
     `Cas6D` model, or on the runners given (e.g. the shipped onnxruntime sessions); the
     queries after the first `skip` (the held-out ones with `skip` = 50), at most `limit`
     (0: all)."""
-    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
-    cfg = CascadeConfig()
-    pipe = CascadePipeline(runners, cfg)
+    runners, pipe = _pipeline(model)
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit or None, skip=skip)
-        yield obj, task, prepare_support(task.support, runners, cfg), pipe
+        yield obj, task, prepare_support(task.support, runners, pipe.cfg), pipe
 
 
 def detector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
@@ -216,10 +221,9 @@ def _synthetic_groups(model, groups: int, per_group: int, seed: int = 999,
 
     from .synth import make_generator
 
-    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
+    runners, pipe = _pipeline(model)
     cfg = synth_config("val", synth)
     gen = make_generator("detector", seed, cfg)
-    pipe = CascadePipeline(runners, CascadeConfig())
     for g in range(groups):
         sup = gen.group(g).support
         views = [SupportView(img, k, p) for img, k, p in zip(sup.images, sup.K, sup.poses,
@@ -431,15 +435,28 @@ def _outside_box_grey(image: np.ndarray, K: np.ndarray, pose: np.ndarray, obj) -
     return out
 
 
-# which photos the rendered-object table paints over: the supports, the queries, or both;
-# "grey" also replaces everything around the object by mid-grey (no surroundings), "boxed"
-# greys the support photos outside the object's projected extent box (nothing rendered),
-# "query boxed" the query photo outside it at the true pose (so only the true start's rows
-# are what a pipeline boxing the query at its current pose would see)
-RENDERED_SIDES = {"photos": (), "rendered supports": ("support",),
-                  "rendered queries": ("query",), "both rendered": ("support", "query"),
-                  "both rendered on grey": ("support", "query", "grey"),
-                  "supports boxed": ("boxed",), "both boxed": ("boxed", "query boxed")}
+# what the rendered-object table does to the support photos and to the query photos, in
+# this order: "grey" (everything mid-grey), "boxed" (mid-grey outside the object's projected
+# extent box; for the query at its true pose, so only the true start's rows are what a
+# pipeline boxing the query at its current pose would see), "render" (the object painted
+# by a render of its mesh)
+RENDERED_SIDES = {"photos": ((), ()), "rendered supports": (("render",), ()),
+                  "rendered queries": ((), ("render",)),
+                  "both rendered": (("render",), ("render",)),
+                  "both rendered on grey": (("grey", "render"), ("grey", "render")),
+                  "supports boxed": (("boxed",), ()), "both boxed": (("boxed",), ("boxed",))}
+
+
+def _painted(a, ops: tuple[str, ...], mesh, obj) -> np.ndarray:
+    """The photo of BOP annotation `a` after the `RENDERED_SIDES` operations `ops`."""
+    image = a.read_image()
+    if "grey" in ops:
+        image = np.full_like(image, 128)
+    if "boxed" in ops:
+        image = _outside_box_grey(image, a.K, a.pose, obj)
+    if "render" in ops:
+        image = _render_over(image, a.K, a.pose, mesh)
+    return image
 
 
 def rendered_object_translation(model, root: str, objects, shots: int, limit: int,
@@ -450,46 +467,28 @@ def rendered_object_translation(model, root: str, objects, shots: int, limit: in
     goes with rendered supports comes from the support side, one that goes with rendered
     queries from the query side; on grey, the photos' surroundings are gone too.  Rows as
     `translation_response`'s, `object` labelled "<id> <side>"."""
-    from service.datasets.bop import support_manifest
-    from service.support import support_set_from_manifest
+    from service.datasets.bop import build_support_set
 
     from .synth.loaders import load_ply
 
-    runners = TorchRunners(model) if isinstance(model, Cas6D) else model
-    cfg = CascadeConfig()
-    pipe = CascadePipeline(runners, cfg)
+    runners, pipe = _pipeline(model)
     rows = []
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit or None, skip=skip)
         mesh = load_ply(f"{root}/models/obj_{obj:06d}.ply")
         frame = task.support.frame
         for side in sides:
-            painted = RENDERED_SIDES[side]
-
-            def photo(a, painted=painted):
-                image = a.read_image()
-                return np.full_like(image, 128) if "grey" in painted else image
-
+            support_ops, query_ops = RENDERED_SIDES[side]
             support = task.support
-            if "boxed" in painted:
-                support = support_set_from_manifest(
-                    support_manifest(task.obj, task.support_annotations),
-                    {a.name: _outside_box_grey(a.read_image(), a.K, a.pose, task.obj)
-                     for a in task.support_annotations})
-            if "support" in painted:
-                support = support_set_from_manifest(
-                    support_manifest(task.obj, task.support_annotations),
-                    {a.name: _render_over(photo(a), a.K, a.pose, mesh)
-                     for a in task.support_annotations})
-            prep = prepare_support(support, runners, cfg)
+            if support_ops:
+                anns = task.support_annotations
+                support = build_support_set(task.obj, anns, images={
+                    a.name: _painted(a, support_ops, mesh, task.obj) for a in anns})
+            prep = prepare_support(support, runners, pipe.cfg)
             moves: dict[str, list] = {}
             for q in task.queries:
-                image = photo(q)
-                if "query boxed" in painted:
-                    image = _outside_box_grey(image, q.K, q.pose, task.obj)
-                if "query" in painted:
-                    image = _render_over(image, q.K, q.pose, mesh)
-                _translation_moves(pipe, prep, image, q.K, frame.normalise_pose(q.pose), moves)
+                _translation_moves(pipe, prep, _painted(q, query_ops, mesh, task.obj), q.K,
+                                   frame.normalise_pose(q.pose), moves)
             rows += _translation_rows(f"{obj} {side}", moves)
     return rows
 

@@ -72,12 +72,10 @@ def test_unknown_init_is_refused(lmo_query):
         _build(lmo_query[0], init="classical")
 
 
-def test_rotation_only_stage_turns_the_pose_and_keeps_its_position(lmo_query):
-    """rotation_only_stages=[1]: stage 1's offset and scale outputs are not applied.  From
-    the same starts, its rotations are those of the full stage 1 and its translations are
-    the starts' own."""
+def _stage1_from_template(lmo_query, option: str):
+    """The template's starts, and stage 1 run from them with every output applied (`()`)
+    and with `option` = [1] (`(1,)`), candidates in the initialiser's order."""
     from service.cascade import CascadeConfig, CascadePipeline
-    from service.geometry import rotation_angle
 
     support, image, K = lmo_query
     est = _build(support, init="template")
@@ -85,10 +83,20 @@ def test_rotation_only_stage_turns_the_pose_and_keeps_its_position(lmo_query):
     frame = est.prepared.frame
     starts = np.stack([frame.normalise_pose(c.pose) for c in first.candidates])
     runs = {}
-    for only in ((), (1,)):
-        pipe = CascadePipeline(est.runners, CascadeConfig(rotation_only_stages=only,
-                                                          rank="initial"))
-        runs[only] = pipe.run(est.prepared, image, K, stages=1, prior_pose=starts)["candidates"]
+    for stages in ((), (1,)):
+        pipe = CascadePipeline(est.runners, CascadeConfig(**{option: stages}, rank="initial"))
+        runs[stages] = pipe.run(est.prepared, image, K, stages=1,
+                                prior_pose=starts)["candidates"]
+    return starts, runs
+
+
+def test_rotation_only_stage_turns_the_pose_and_keeps_its_position(lmo_query):
+    """rotation_only_stages=[1]: stage 1's offset and scale outputs are not applied.  From
+    the same starts, its rotations are those of the full stage 1 and its translations are
+    the starts' own."""
+    from service.geometry import rotation_angle
+
+    starts, runs = _stage1_from_template(lmo_query, "rotation_only_stages")
     for full, turned, start in zip(runs[()], runs[(1,)], starts, strict=True):
         np.testing.assert_allclose(turned.pose[:, 3], start[:, 3], atol=1e-9)
         np.testing.assert_allclose(turned.pose[:, :3], full.pose[:, :3], atol=1e-9)
@@ -101,18 +109,7 @@ def test_fixed_depth_stage_keeps_the_distance_and_moves_the_rest(lmo_query):
     """fixed_depth_stages=[1]: stage 1's log2 scale output is not applied.  From the same
     starts, the rotations are the full stage's, each pose keeps its start's distance from
     the camera and lies on the ray through the full stage's image position."""
-    from service.cascade import CascadeConfig, CascadePipeline
-
-    support, image, K = lmo_query
-    est = _build(support, init="template")
-    first = est.initialiser.estimate(image, K)
-    frame = est.prepared.frame
-    starts = np.stack([frame.normalise_pose(c.pose) for c in first.candidates])
-    runs = {}
-    for fixed in ((), (1,)):
-        pipe = CascadePipeline(est.runners, CascadeConfig(fixed_depth_stages=fixed,
-                                                          rank="initial"))
-        runs[fixed] = pipe.run(est.prepared, image, K, stages=1, prior_pose=starts)["candidates"]
+    starts, runs = _stage1_from_template(lmo_query, "fixed_depth_stages")
     for full, kept, start in zip(runs[()], runs[(1,)], starts, strict=True):
         np.testing.assert_allclose(kept.pose[:, :3], full.pose[:, :3], atol=1e-9)
         t_full, t_kept = full.pose[:, 3], kept.pose[:, 3]

@@ -213,9 +213,13 @@ def support_manifest(obj: BopObject, support: list[BopAnnotation], object_id: st
 
 
 def build_support_set(obj: BopObject, support: list[BopAnnotation],
-                      object_id: str | None = None, up=None) -> SupportSet:
+                      object_id: str | None = None, up=None,
+                      images: dict[str, np.ndarray] | None = None) -> SupportSet:
+    """The support set of `support`'s photos, read from disk unless `images` (keyed by
+    annotation name) gives them, e.g. edited copies for a diagnosis."""
     manifest = support_manifest(obj, support, object_id, up)
-    images = {a.name: a.read_image() for a in support}
+    if images is None:
+        images = {a.name: a.read_image() for a in support}
     s = support_set_from_manifest(manifest, images)
     s.meta.update({"dataset": "bop", "scene": support[0].scene_id if support else None,
                    "obj_id": obj.obj_id, "image_ids": [a.image_id for a in support]})
