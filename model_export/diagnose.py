@@ -128,19 +128,20 @@ def rotation_response(model: Cas6D, stage: int = 0, turn: float = 0.25, batches:
             "max_target_error": float(np.abs(np.abs(true) - turn).max())}
 
 
-def _pipeline(model) -> tuple:
-    """(runners, pipeline with the default settings): torch runners for a `Cas6D` model,
-    or the runners given (e.g. the shipped onnxruntime sessions)."""
+def _pipeline(model, cfg: CascadeConfig | None = None) -> tuple:
+    """(runners, pipeline with `cfg`, the default settings unless given): torch runners for
+    a `Cas6D` model, or the runners given (e.g. the shipped onnxruntime sessions)."""
     runners = TorchRunners(model) if isinstance(model, Cas6D) else model
-    return runners, CascadePipeline(runners, CascadeConfig())
+    return runners, CascadePipeline(runners, cfg or CascadeConfig())
 
 
-def _lmo_objects(model, root: str, objects, shots: int, limit: int, skip: int = 0):
+def _lmo_objects(model, root: str, objects, shots: int, limit: int, skip: int = 0,
+                 cfg: CascadeConfig | None = None):
     """(object id, task, prepared support, pipeline) per LM-O object, on torch runners for a
     `Cas6D` model, or on the runners given (e.g. the shipped onnxruntime sessions); the
     queries after the first `skip` (the held-out ones with `skip` = 50), at most `limit`
-    (0: all)."""
-    runners, pipe = _pipeline(model)
+    (0: all); the pipeline and preparation with `cfg` when given."""
+    runners, pipe = _pipeline(model, cfg)
     for obj in objects:
         task = prepare_task(root, 2, obj, shots, limit=limit or None, skip=skip)
         yield obj, task, prepare_support(task.support, runners, pipe.cfg), pipe
@@ -371,16 +372,18 @@ def _translation_rows(obj, moves: dict) -> list[dict]:
 
 
 def translation_response(model, root: str, objects, shots: int, limit: int,
-                         skip: int = 0) -> list[dict]:
+                         skip: int = 0, cfg: CascadeConfig | None = None) -> list[dict]:
     """The refiner's translation outputs on LM-O: the true pose, and the true pose moved in
     depth (log2 ±0.15, along the ray, so the centre projects where it did) or sideways
     (±0.2 object radii along the camera's x), each chained through every stage.  Per start
     and stage: the median depth change (log2) and sideways change (radii) from the start,
     and for a moved start the share moved back with the right sign and the median
     correction over the move (1 = undone).  From the true pose any change is drift.
-    `model` is a `Cas6D` or a set of runners (e.g. the shipped onnxruntime sessions)."""
+    `model` is a `Cas6D` or a set of runners (e.g. the shipped onnxruntime sessions); `cfg`
+    the pipeline's settings (e.g. `grey_surroundings`: each start greys the query by its
+    own box, as the pipeline does)."""
     rows = []
-    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
+    for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip, cfg):
         frame = task.support.frame
         moves: dict[str, list] = {}
         for q in task.queries:
@@ -418,21 +421,9 @@ def _render_over(image: np.ndarray, K: np.ndarray, pose: np.ndarray, mesh) -> np
 def _outside_box_grey(image: np.ndarray, K: np.ndarray, pose: np.ndarray, obj) -> np.ndarray:
     """The photo with everything outside the convex hull of the object's projected extent
     box (BOP `box_center`/`box_size`, the extent a user uploads) set to mid-grey."""
-    import itertools
+    from service.geometry import box_corners, grey_outside
 
-    import cv2
-
-    from service.geometry import project_points
-
-    half = np.asarray(obj.box_size, float) / 2
-    corners = np.array([np.asarray(obj.box_center, float) + half * np.array(sgn)
-                        for sgn in itertools.product((-1, 1), repeat=3)])
-    uv = project_points(np.asarray(K, float), np.asarray(pose, float), corners)
-    keep = np.zeros(image.shape[:2], np.uint8)
-    cv2.fillConvexPoly(keep, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
-    out = np.full_like(image, 128)
-    out[keep > 0] = image[keep > 0]
-    return out
+    return grey_outside(image, K, pose, box_corners(obj.box_center, obj.box_size))
 
 
 # what the rendered-object table does to the support photos and to the query photos, in
@@ -652,6 +643,10 @@ def main(argv=None) -> None:
     ap.add_argument("--rendered-sides", default=",".join(RENDERED_SIDES),
                     help=f"comma-separated sides of the rendered-object table, of: "
                          f"{', '.join(RENDERED_SIDES)}")
+    ap.add_argument("--grey-surroundings", action="store_true",
+                    help="the LM-O translation table with the refiner's crops greyed outside "
+                         "the projected extent box (`CascadeConfig.grey_surroundings`; the "
+                         "query by each start's own box)")
     ap.add_argument("--drift-by-visibility", action="store_true",
                     help="also the depth drift from the true LM-O pose per visible-fraction "
                          "band (visib_fract), and its rank correlation with the visible share")
@@ -735,7 +730,8 @@ def main(argv=None) -> None:
                    f"{r['median_centre_err_d']:.3f}", f"{r['median_abs_log2_size_err']:.3f}"]
                   for r in frame])
     trans = [] if args.skip_translation else translation_response(
-        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip)
+        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip,
+        CascadeConfig(grey_surroundings=args.grey_surroundings))
     if args.synthetic_translation:
         for spec in args.synth_translation or [""]:
             synth = parse_synth(spec)

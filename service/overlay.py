@@ -7,18 +7,11 @@ import itertools
 import cv2
 import numpy as np
 
-from .geometry import transform_points
+from .geometry import box_corners, transform_points
 
 _EDGES = [(a, b) for a, b in itertools.combinations(range(8), 2)
           if bin(a ^ b).count("1") == 1]  # box corners differing in one coordinate
 _LIMIT = 1 << 20
-
-
-def box_corners(center, size) -> np.ndarray:
-    c = np.asarray(center, float).reshape(3)
-    h = np.abs(np.asarray(size, float).reshape(3)) / 2.0
-    signs = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], float) * 2 - 1
-    return c + signs * h
 
 
 def _project(K: np.ndarray, pose: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -125,3 +125,81 @@ def test_bad_stage_lists_are_refused(name):
 
     with pytest.raises(ValueError, match=f"option {name}"):
         CascadeConfig(**{name: (0,)})
+
+
+class _RecordingRunners:
+    """The runners, with every batch the feature stage is given kept."""
+
+    def __init__(self, inner):
+        self.inner, self.batches = inner, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def features(self, images):
+        self.batches.append(np.array(images))
+        return self.inner.features(images)
+
+
+def test_grey_surroundings_greys_the_refiners_crops_only(lmo_query, tmp_path):
+    """grey_surroundings: the refiner's support maps come from crops greyed outside the
+    projected extent box (its own stride-8 copy; the detector's and selector's maps stay
+    the photos'), and the query crop it reads is greyed outside the box at the starting
+    pose, pixel for pixel the photo's crop inside.  Kept on disk and read back whole."""
+    from service.cascade import CascadeConfig, CascadePipeline, PreparedSupport
+    from service.geometry import GREY, hull_mask, object_crop
+
+    support, image, K = lmo_query
+    plain = _build(support, init="template").prepared
+    est = _build(support, init="template", grey_surroundings=True)
+    prep = est.prepared
+    assert prep.grey_box_scale == 1.1 and plain.grey_box_scale == 0.0
+    assert plain.refine_f8.size == 0 and prep.refine_f8.shape == plain.rot_f8.shape
+    np.testing.assert_array_equal(prep.rot_f8, plain.rot_f8)
+    np.testing.assert_array_equal(prep.rot_s8, plain.rot_s8)
+    assert not np.allclose(prep.refine_f8, plain.rot_f8, atol=1e-2)
+    assert not np.allclose(prep.rot_f4.astype(float), plain.rot_f4.astype(float), atol=1e-2)
+    prep.save(tmp_path / "prep.npz")
+    again = PreparedSupport.load(tmp_path / "prep.npz")
+    np.testing.assert_array_equal(again.refine_f8, prep.refine_f8)
+    np.testing.assert_allclose(again.frame.corners, support.frame.corners, atol=1e-9)
+    assert again.grey_box_scale == 1.1
+
+    first = est.initialiser.estimate(image, K)
+    frame = prep.frame
+    starts = np.stack([frame.normalise_pose(c.pose) for c in first.candidates])
+    rec = _RecordingRunners(est.runners)
+    grey = CascadePipeline(rec, CascadeConfig(grey_surroundings=True, rank="initial"))
+    moved = grey.run(prep, image, K, stages=1, prior_pose=starts)["candidates"]
+    query = rec.batches[0].transpose(0, 2, 3, 1)  # the refiner's query crops, one per start
+    box = prep.grey_box(1.1)
+    for crop, start in zip(query, starts, strict=True):
+        w = object_crop(K, start, size=128)
+        inside = hull_mask((128, 128), w.K, w.pose_to_crop(start), box)
+        assert 0.1 < inside.mean() < 0.9
+        np.testing.assert_array_equal(crop[inside], w.warp(image)[inside])
+        assert np.all(crop[~inside] == GREY)
+    unmasked = CascadePipeline(est.runners, CascadeConfig(rank="initial")).run(
+        plain, image, K, stages=1, prior_pose=starts)["candidates"]
+    assert max(np.abs(a.pose - b.pose).max() for a, b in zip(moved, unmasked,
+                                                             strict=True)) > 1e-4
+
+
+def test_grey_surroundings_needs_maps_greyed_alike(lmo_query):
+    """A preparation greyed otherwise (or not at all) is refused by the pipeline and
+    rebuilt by the estimator; one greyed alike is kept."""
+    from service.cascade import CascadeConfig, CascadePipeline
+
+    support, image, K = lmo_query
+    plain = _build(support).prepared
+    start = plain.crop_pose[0][None]
+    with pytest.raises(ValueError, match="prepare the object again"):
+        CascadePipeline(_build(support, prepared=plain).runners,
+                        CascadeConfig(grey_surroundings=True)).run(
+            plain, image, K, stages=1, prior_pose=start)
+    assert _build(support, prepared=plain).prepared is plain
+    rebuilt = _build(support, prepared=plain, grey_surroundings=True).prepared
+    assert rebuilt is not plain and rebuilt.grey_box_scale == 1.1
+    assert _build(support, prepared=rebuilt, grey_surroundings=True).prepared is rebuilt
+    with pytest.raises(ValueError, match="grey_box_scale"):
+        CascadeConfig(grey_box_scale=0.0)

@@ -143,6 +143,46 @@ def test_object_frame_from_box_hand_computed():
     pts_frame = g.ObjectFrame.from_points([[0, 0, 0], [2, 0, 0], [1, 1, 0]])
     np.testing.assert_allclose(pts_frame.center, [1, 0.5, 0])
     assert pts_frame.diameter == pytest.approx(2 * np.sqrt(1.25))
+    # the extent box is kept: the box given, or the points' bounding box
+    np.testing.assert_allclose(frame.corners.min(0), [-2, 1, 1.5])
+    np.testing.assert_allclose(frame.corners.max(0), [4, 3, 4.5])
+    np.testing.assert_allclose(pts_frame.corners.min(0), [0, 0, 0])
+    np.testing.assert_allclose(pts_frame.corners.max(0), [2, 1, 0])
+
+
+# ---------- the extent box in images ----------
+
+
+def test_box_corners_order_and_scaling_hand_computed():
+    c = g.box_corners([1, 2, 3], [2, 4, -6])  # a negative size is its magnitude
+    np.testing.assert_allclose(c[0], [0, 0, 0])
+    np.testing.assert_allclose(c[1], [0, 0, 6])  # bit 0: z
+    np.testing.assert_allclose(c[2], [0, 4, 0])  # bit 1: y
+    np.testing.assert_allclose(c[4], [2, 0, 0])  # bit 2: x
+    np.testing.assert_allclose(c[7], [2, 4, 6])
+    np.testing.assert_allclose(g.scaled_box(c, 1.5)[7], [2.5, 5, 7.5])
+    np.testing.assert_allclose(g.scaled_box(c, 1.5).mean(0), [1, 2, 3])
+
+
+def test_grey_outside_keeps_the_projected_box_hand_computed():
+    """A cube of side 2 at depth 10 seen by f = 100, c = (50, 50): its near face (z = 9)
+    spans 50 ± 100/9 = 38.9..61.1 px, which bounds the hull of all eight corners."""
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    pose = g.make_pose(np.eye(3), [0.0, 0.0, 10.0])
+    corners = g.box_corners([0, 0, 0], [2, 2, 2])
+    image = np.random.default_rng(0).integers(0, 256, (100, 100, 3), dtype=np.uint8)
+    out = g.grey_outside(image, K, pose, corners)
+    inside = g.hull_mask((100, 100), K, pose, corners)
+    ys, xs = np.nonzero(inside)
+    assert xs.min() in (39, 40) and xs.max() in (60, 61)
+    assert ys.min() in (39, 40) and ys.max() in (60, 61)
+    np.testing.assert_array_equal(out[inside], image[inside])
+    assert np.all(out[~inside] == g.GREY)
+    assert not np.shares_memory(out, image)
+    # a box around the camera has no image: nothing is greyed
+    behind = g.make_pose(np.eye(3), [0.0, 0.0, 0.5])
+    assert g.hull_mask((100, 100), K, behind, corners) is None
+    np.testing.assert_array_equal(g.grey_outside(image, K, behind, corners), image)
 
 
 @given(quats, st.tuples(finite, finite, finite), st.floats(0.01, 1000.0))

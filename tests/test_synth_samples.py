@@ -314,3 +314,31 @@ def test_crop_effects_change_only_the_query_crop():
 
     assert energy(b.query) < 0.5 * energy(a.query)
     assert np.abs(b.query.astype(int) - cv2.GaussianBlur(a.query, (0, 0), 2.0)).max() <= 1
+
+
+def test_refiner_grey_box_greys_both_sides_outside_the_extent_box():
+    """`refiner_grey_box`: the same scene, with the query crop greyed outside the target's
+    extent box at the starting pose and each support crop outside it at its own pose, as
+    the runtime's `grey_surroundings` does; the override is part of the input format, so
+    validation applies it too."""
+    from dataclasses import replace
+
+    from model_export.synth.samples import grey_box
+    from model_export.train.data import input_format
+    from service.geometry import GREY, hull_mask
+
+    gen = make_generator("refiner", 5, SMALL)
+    a = gen(1)
+    b = make_generator("refiner", 5, replace(SMALL, refiner_grey_box=1.1))(1)
+    assert np.array_equal(a.pose_init, b.pose_init) and np.array_equal(a.pose_gt, b.pose_gt)
+    box = grey_box(gen.group(0).target, 1.1)
+    v = gen.group(0).target.mesh.vertices
+    np.testing.assert_allclose(box.max(0) - box.min(0), 1.1 * (v.max(0) - v.min(0)))
+    sides = [(a.query, b.query, a.query_K, a.pose_init)] + list(zip(
+        a.support.images, b.support.images, a.support.K, a.support.poses, strict=True))
+    for before, after, K, pose in sides:
+        inside = hull_mask(before.shape[:2], K, pose, box)
+        assert 0.05 < inside.mean() < 0.95
+        np.testing.assert_array_equal(after[inside], before[inside])
+        assert np.all(after[~inside] == GREY)
+    assert input_format({"refiner_grey_box": 1.1, "mesh_prob": 0.6}) == {"refiner_grey_box": 1.1}

@@ -32,8 +32,10 @@ from service.geometry import (
     CROP_SIZE,
     CropWarp,
     apparent_scale,
+    box_corners,
     compose,
     crop_intrinsics,
+    grey_outside,
     initial_pose,
     invert,
     look_at_pose,
@@ -42,6 +44,7 @@ from service.geometry import (
     project_points,
     ray_crop,
     rotation_angle,
+    scaled_box,
     transform_points,
 )
 
@@ -110,6 +113,11 @@ class SynthConfig:
     # low-resolution emulation, so blur, noise, JPEG and sharpening vary independently of
     # the source's scale (default: none, and no draws)
     crop_effects: EffectConfig = field(default_factory=EffectConfig.none)
+    # refiner: > 0 greys the query crop outside the target's extent box (its vertices'
+    # bounding box, scaled by this about its centre) projected at the starting pose, and
+    # each support crop outside it at its own pose, as `CascadeConfig.grey_surroundings`
+    # with `grey_box_scale` does at run time; 0: the crops as rendered
+    refiner_grey_box: float = 0.0
     support: SupportConfig = field(default_factory=SupportConfig)
     # diagnostics: the target object of group g is targets[g % len] (mesh ids, e.g.
     # "ply:<path>") instead of a draw from the split; the rest of each scene is unchanged.
@@ -376,6 +384,13 @@ class _Generator:
         return None if r >= CROP_SIZE else make_warp(r)
 
 
+def grey_box(obj: SynthObject, factor: float) -> np.ndarray:
+    """(8, 3) the object's extent box (its normalised vertices' bounding box: what a user
+    uploads as the extent) scaled by `factor` about its centre."""
+    v = obj.mesh.vertices
+    return scaled_box(box_corners((v.min(0) + v.max(0)) / 2, v.max(0) - v.min(0)), factor)
+
+
 def _support_is_sphere(sup: SupportData) -> bool:
     d = sup.directions() @ (sup.up / np.linalg.norm(sup.up))
     return bool(d.min() < np.sin(np.radians(-20.0)))
@@ -540,10 +555,16 @@ class RefinerGenerator(_Generator):
             Ks.append(Kk)
             poses.append(Pk)
             angles.append(a)
+        query = cr.image
+        if cfg.refiner_grey_box > 0:  # the runtime's `grey_surroundings`, on both sides
+            box = grey_box(grp.target, cfg.refiner_grey_box)
+            query = grey_outside(query, w.K, pose_init, box)
+            imgs = [grey_outside(im, Kk, Pk, box) for im, Kk, Pk in zip(imgs, Ks, poses,
+                                                                          strict=True)]
         support = SupportCrops(np.stack(imgs), np.stack(masks), np.stack(Ks), np.stack(poses),
                                idx.astype(int), np.asarray(angles))
         return RefinerSample(
-            query=cr.image, query_mask=cr.mask, query_K=w.K, pose_init=pose_init,
+            query=query, query_mask=cr.mask, query_K=w.K, pose_init=pose_init,
             pose_gt=pose_gt, delta=compose(pose_gt, invert(pose_init)), start_view=j,
             K_image=K, pose_init_image=pose_p, pose_gt_image=pose, crop_H=w.H,
             init_rot_err_deg=float(np.degrees(rotation_angle(pose_p[:, :3], pose[:, :3]))),

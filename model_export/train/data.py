@@ -154,6 +154,16 @@ def parse_synth(spec: str | None) -> dict:
     return out
 
 
+# SynthConfig overrides that change what the networks are given, as the runtime will give
+# it (not the scenes drawn): validation applies them too
+INPUT_FORMAT = ("refiner_grey_box",)
+
+
+def input_format(synth: dict) -> dict:
+    """The `INPUT_FORMAT` part of a module's overrides (for validation)."""
+    return {k: v for k, v in synth.items() if k in INPUT_FORMAT}
+
+
 def synth_config(split: str = "train", synth: dict | None = None) -> SynthConfig:
     """SynthConfig for `split` with `parse_synth`'s overrides, nested ones included."""
     from dataclasses import replace

@@ -24,7 +24,7 @@ import torch
 
 from ..nets import Cas6D
 from ..nets.config import PROFILES
-from .data import parse_synth, torch_loader
+from .data import input_format, parse_synth, torch_loader
 from .objectives import OBJECTIVES
 
 
@@ -118,13 +118,16 @@ def _has_retrieval(path: str) -> bool:
     return any(k.startswith("features.ret.") for k in state)
 
 
-def validate(model: Cas6D, modules, args, batches: int) -> dict:
+def validate(model: Cas6D, modules, args, batches: int, synth: dict | None = None) -> dict:
+    """Losses on the val split's scenes, given to the networks as in training
+    (`input_format` of the module's `synth` overrides; the scenes stay the defaults)."""
+    synth = synth or {}
     model.eval()
     out = {}
     with torch.no_grad():
         for m in modules:
             it = iter(torch_loader(m, args.seed + 999, _batch_sizes(args.batch)[m], 0,
-                                   split="val"))
+                                   split="val", synth=input_format(synth.get(m, {}))))
             kw = {"fresh": 0.0} if m == "refiner" else {}  # the real cascade: stages chain
             stats = [OBJECTIVES[m](model, next(it), **kw)[1] for _ in range(batches)]
             for k in stats[0]:
@@ -246,7 +249,7 @@ def main(argv=None) -> None:
                               for k, v in row.items()}), flush=True)
         if step % args.val_every == 0 or step == args.steps:
             row = row or {"step": step, "time_s": round(time.time() - t0, 1)}
-            row.update(validate(model, modules, args, args.val_batches))
+            row.update(validate(model, modules, args, args.val_batches, synth))
             print("val", json.dumps({k: round(v, 4) for k, v in row.items()
                                      if k.startswith("val_")}), flush=True)
         if row is not None:

@@ -37,6 +37,14 @@ class CascadeConfig:
     # LM-O figures (README, "Stage 1 from the template poses"), so the template's box depth
     # is worse than the refiner's
     fixed_depth_stages: tuple[int, ...] = ()
+    # the refiner's support crops (by their known poses) and query crops (by the candidate's
+    # pose as the refiner starts) with everything outside the projected extent box set to
+    # grey (`geometry.extent`), its corners moved from the centre by `grey_box_scale`: the
+    # refiner's depth push on LM-O comes from the photos' surroundings (README, "It is the
+    # surroundings.").  Needs the extent box (`ObjectFrame.corners`); the detector and the
+    # selector still see the photos
+    grey_surroundings: bool = False
+    grey_box_scale: float = 1.1
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
     # in the order the candidates came in, the selector's score or the initialiser's own
@@ -86,6 +94,9 @@ class CascadeConfig:
             stages = getattr(self, name)
             if any(int(s) != s or s < 1 for s in stages):
                 raise ValueError(f"option {name}: stage numbers from 1, got {list(stages)!r}")
+        if not (np.isfinite(self.grey_box_scale) and self.grey_box_scale > 0):
+            raise ValueError(f"option grey_box_scale must be a number > 0, got "
+                             f"{self.grey_box_scale!r}")
         if self.appearance_views < 1:
             raise ValueError(f"option appearance_views must be >= 1, got "
                              f"{self.appearance_views!r}")

@@ -22,6 +22,7 @@ from ..geometry import (
     CropWarp,
     aligned_crop,
     camera_center,
+    grey_outside,
     initial_pose,
     inplane_angle,
     object_crop,
@@ -325,14 +326,18 @@ class CascadePipeline:
     def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                cands: list[Candidate], stages: int) -> None:
         size, n_sup = self.cfg.crop_size, self.cfg.refiner_supports
+        exact = self.cfg.align == "exact"
+        box = self._grey_box(prep, exact)
         q_warps = [object_crop(K, c.pose, size=size) for c in cands]
-        q_imgs = np.stack([w.warp(image) for w in q_warps])
-        q_maps = self.runners.features(to_chw(q_imgs))
         poses = [w.pose_to_crop(c.pose) for w, c in zip(q_warps, cands, strict=True)]
+        q_imgs = [w.warp(image) for w in q_warps]
+        if box is not None:  # the query's surroundings as the starting pose places the box
+            q_imgs = [grey_outside(q, w.K, p, box) for q, w, p in zip(q_imgs, q_warps, poses,
+                                                                       strict=True)]
+        q_maps = self.runners.features(to_chw(np.stack(q_imgs)))
         # support crops turned to each candidate's in-plane orientation: exactly (features of
         # freshly cut crops) or to the nearest prepared rotation (features cached per object)
         crops = prep.crops
-        exact = self.cfg.align == "exact"
         s_Ks, s_poses, s_imgs, s_idx = [], [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
             near = nearest_views(prep, c.pose, n_sup)
@@ -341,7 +346,7 @@ class CascadePipeline:
                 angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
                 if exact:
                     img, kk, pp = crops.turned(j, angle, size)
-                    s_imgs.append(img)
+                    s_imgs.append(img if box is None else grey_outside(img, kk, pp, box))
                 else:
                     r = int(np.argmin(np.abs(np.angle(np.exp(1j * (prep.rotations - angle))))))
                     kk, pp = crops.turned_camera(j, float(prep.rotations[r]), size)
@@ -373,6 +378,17 @@ class CascadePipeline:
                 cands[i].pose = q_warps[i].pose_from_crop(poses[i])
                 cands[i].stage_poses.append(cands[i].pose)
                 cands[i].confidence = _sigmoid(float(conf[i]))
+
+    def _grey_box(self, prep: PreparedSupport, exact: bool) -> np.ndarray | None:
+        """The normalised box outside which the refiner's crops are greyed, or None (off, or
+        no extent box).  Cached support maps must have been greyed with the same box."""
+        if not self.cfg.grey_surroundings or not len(prep.box_n):
+            return None
+        if not exact and prep.grey_box_scale != self.cfg.grey_box_scale:
+            raise ValueError(f"the prepared support's refiner maps were greyed with box scale "
+                             f"{prep.grey_box_scale} (0: not greyed), the config asks for "
+                             f"{self.cfg.grey_box_scale}; prepare the object again")
+        return prep.grey_box(self.cfg.grey_box_scale)
 
     def appearance(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                    cands: list[Candidate]) -> None:

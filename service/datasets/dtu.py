@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..geometry import ObjectFrame, camera_centers, farthest_point_sampling
+from ..geometry import ObjectFrame, box_corners, camera_centers, farthest_point_sampling
 from ..support import Extent, Manifest, SupportSet, ViewSpec, read_image, support_set_from_manifest
 
 
@@ -73,13 +73,6 @@ class DtuScene:
     def corners(self) -> np.ndarray:
         """(8, 3) corners of the extent box (the "model points" for metrics)."""
         return box_corners(self.center, self.box_size)
-
-
-def box_corners(center, size) -> np.ndarray:
-    c = np.asarray(center, float).reshape(3)
-    h = np.asarray(size, float).reshape(3) / 2.0
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    return c + signs * h
 
 
 def load_scene(root: str | Path) -> DtuScene:

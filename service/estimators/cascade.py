@@ -18,11 +18,18 @@ from ..cascade import CascadeConfig, CascadePipeline, StageRunners, prepare_supp
 from ..cascade.manifest import load_manifest
 from ..cascade.onnx_runners import OnnxRunners
 from ..cascade.pipeline import Detection
+from ..cascade.prepare import PreparedSupport
 from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
 _lock = threading.Lock()
 INITS = ("learned", "template", "template_box")
+
+
+def _prepared_for(prep: PreparedSupport, cfg: CascadeConfig) -> bool:
+    """Whether a kept preparation's refiner maps were greyed as `cfg` asks (or not at all)."""
+    wanted = cfg.grey_box_scale if cfg.grey_surroundings and len(prep.box_n) else 0.0
+    return prep.grey_box_scale == wanted
 
 
 def model_dir() -> Path:
@@ -65,9 +72,13 @@ class CascadeEstimator(Estimator):
             trunk_weight=float(extra.get("trunk_weight", base.trunk_weight)),
             evidence_trunk_weight=float(extra.get("evidence_trunk_weight",
                                                   base.evidence_trunk_weight)),
+            grey_surroundings=bool(extra.get("grey_surroundings", base.grey_surroundings)),
+            grey_box_scale=float(extra.get("grey_box_scale", base.grey_box_scale)),
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
-        self.prepared = extra.get("prepared") or prepare_support(support, self.runners, cfg)
+        self.prepared = extra.get("prepared")
+        if self.prepared is None or not _prepared_for(self.prepared, cfg):
+            self.prepared = prepare_support(support, self.runners, cfg)
         # init="template": the classical detector + retrieval of `nearest-view` proposes the
         # K initial poses and the learned refiner takes over; init="template_box": only its
         # box (detection + local search), the learned selector picks the views on it

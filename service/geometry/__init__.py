@@ -15,6 +15,7 @@ from .crops import (
     sphere_box,
     sub_crop,
 )
+from .extent import GREY, box_corners, grey_outside, hull_mask, scaled_box
 from .initial_pose import initial_pose
 from .normalisation import ObjectFrame, camera_centers, estimate_up
 from .poses import (
@@ -51,10 +52,12 @@ __all__ = [
     "CROP_FILL",
     "CROP_SIZE",
     "CropWarp",
+    "GREY",
     "ObjectFrame",
     "aligned_crop",
     "apparent_scale",
     "axis_angle_to_matrix",
+    "box_corners",
     "camera_center",
     "camera_centers",
     "compose",
@@ -63,6 +66,8 @@ __all__ = [
     "farthest_point_sampling",
     "fundamental_matrix",
     "focal_along_ray",
+    "grey_outside",
+    "hull_mask",
     "inplane_angle",
     "initial_pose",
     "invert",
@@ -85,6 +90,7 @@ __all__ = [
     "rot_y",
     "rot_z",
     "rotation_angle",
+    "scaled_box",
     "similarity_to_rigid",
     "sphere_box",
     "sub_crop",

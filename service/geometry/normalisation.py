@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .extent import box_corners
 from .poses import camera_center, make_pose
 
 
@@ -19,6 +20,9 @@ class ObjectFrame:
     center: np.ndarray  # (3,) in user units, object frame
     diameter: float  # user units; the sphere of this diameter about `center` holds the object
     up: np.ndarray  # (3,) unit vector, object frame: which way is "up" for crops
+    # (8, 3) corners of the extent box the user gave (user units; `extent.box_corners`
+    # order), or None when only the sphere is known
+    corners: np.ndarray | None = None
 
     @staticmethod
     def from_box(center, size, up=None) -> ObjectFrame:
@@ -28,15 +32,18 @@ class ObjectFrame:
             np.asarray(center, float).reshape(3),
             float(np.linalg.norm(size)),
             _unit(up if up is not None else (0.0, 0.0, 1.0)),
+            box_corners(center, size),
         )
 
     @staticmethod
     def from_points(points, up=None) -> ObjectFrame:
-        """Point cloud -> centre of its bounding box and twice the largest distance from it."""
+        """Point cloud -> centre of its bounding box and twice the largest distance from it;
+        the corners are its bounding box's."""
         pts = np.asarray(points, float).reshape(-1, 3)
         center = (pts.min(0) + pts.max(0)) / 2
         diameter = 2.0 * float(np.linalg.norm(pts - center, axis=1).max())
-        return ObjectFrame(center, diameter, _unit(up if up is not None else (0.0, 0.0, 1.0)))
+        return ObjectFrame(center, diameter, _unit(up if up is not None else (0.0, 0.0, 1.0)),
+                           box_corners(center, pts.max(0) - pts.min(0)))
 
     @property
     def half(self) -> float:

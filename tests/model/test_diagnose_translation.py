@@ -170,3 +170,16 @@ def test_outside_box_grey_keeps_the_projected_extent_box():
                                  .vertices)).astype(int)
     assert kept[uv[:, 1], uv[:, 0]].mean() > 0.99
     assert grey[0, 0] and grey[-1, -1] and grey.mean() > 0.5
+
+
+def test_grey_surroundings_reach_the_translation_table(runners, rows):
+    """`--grey-surroundings`: the same starts and stages, with the refiner reading crops
+    greyed outside the extent box (each start's own box in the query), so its moves
+    differ from the photos'."""
+    from service.cascade import CascadeConfig
+
+    out = translation_response(runners, str(LMO), [12], 32, 3,
+                               cfg=CascadeConfig(grey_surroundings=True))
+    assert [(r["start"], r["stage"]) for r in out] == [(r["start"], r["stage"]) for r in rows]
+    assert max(abs(a["median_depth_change_log2"] - b["median_depth_change_log2"])
+               for a, b in zip(out, rows, strict=True)) > 1e-3

@@ -1,0 +1,61 @@
+"""The object's extent box in images: its corners, and photos greyed outside its projection.
+
+The refiner's depth reads the object's surroundings as well as the object (README model
+section, "It is the surroundings."): on LM-O the supports and queries share a cluttered
+scene, and a query read against supports with other surroundings moves the object away.
+Greying everything outside the projected extent box on both sides leaves the object alone
+in each crop.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .poses import transform_points
+
+GREY = 128  # the value surroundings are set to (mid-grey, as the rendered-object diagnosis)
+
+
+def box_corners(center, size) -> np.ndarray:
+    """(8, 3) corners of the axis-aligned box; corner i has sign bits (x, y, z) = (i>>2, i>>1,
+    i) & 1, so corners differing in one bit share an edge."""
+    c = np.asarray(center, float).reshape(3)
+    h = np.abs(np.asarray(size, float).reshape(3)) / 2.0
+    signs = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], float) * 2 - 1
+    return c + signs * h
+
+
+def scaled_box(corners: np.ndarray, factor: float) -> np.ndarray:
+    """The box's corners moved away from its centre by `factor` (a margin for an uncertain
+    pose)."""
+    corners = np.asarray(corners, float)
+    centre = corners.mean(0)
+    return centre + factor * (corners - centre)
+
+
+def hull_mask(shape: tuple[int, int], K: np.ndarray, pose: np.ndarray,
+              points: np.ndarray) -> np.ndarray | None:
+    """(H, W) bool: pixels inside the convex hull of the projected points; None when a point
+    is not in front of the camera (the hull of a box around the camera is not its image)."""
+    cam = transform_points(np.asarray(pose, float), np.asarray(points, float))
+    if np.any(cam[:, 2] <= 1e-6):
+        return None
+    uv = (cam @ np.asarray(K, float).T)[:, :2] / cam[:, 2:3]
+    limit = 4.0 * max(shape) + 16.0  # far-off corners: clip before the integer cast
+    hull = cv2.convexHull(np.round(np.clip(uv, -limit, limit)).astype(np.int32))
+    keep = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(keep, hull, 1)
+    return keep > 0
+
+
+def grey_outside(image: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray,
+                 value: int = GREY) -> np.ndarray:
+    """A copy of `image` with every pixel outside the projected points' convex hull set to
+    `value`; unchanged (a copy) when the hull is undefined (`hull_mask`)."""
+    keep = hull_mask(image.shape[:2], K, pose, points)
+    if keep is None:
+        return image.copy()
+    out = np.full_like(image, value)
+    out[keep] = image[keep]
+    return out
