@@ -220,7 +220,9 @@ class Service:
             support, _ = self.decode_support(manifest, stored.images)
             data = self.load_prepared(record.id, record.version)
             prepared = self.prepare(support, "disk" if data is not None else "lazy", data)
-            if data is None:
+            # kept when new, or when the estimator rebuilt the kept one (prepared for other
+            # settings, e.g. `grey_surroundings`)
+            if data is None or getattr(prepared.estimator, "prepared", None) is not data:
                 self.save_prepared(record.id, record.version, prepared)
             return prepared
 

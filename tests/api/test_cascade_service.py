@@ -57,3 +57,41 @@ def test_cascade_prepared_support_survives_restart(cascade_server, lmo_ape):
     assert np.degrees(rotation_angle(a, b)) < 1e-3
     np.testing.assert_allclose(after["pose"]["t"], before["pose"]["t"], rtol=1e-5, atol=1e-6)
     assert not list((cascade_server.store / "prepared").glob(f"{lmo_ape.object_id}@*.npz"))
+
+
+def test_a_kept_preparation_for_other_settings_is_rebuilt_and_kept(cascade_server, lmo_ape):
+    """Restarted with `grey_surroundings` on, the server does not serve the kept
+    preparation (its refiner maps are the photos'): it rebuilds it and keeps the rebuilt
+    one in its place, so the next restart reads it from disk."""
+    import json
+
+    from service.cascade import PreparedSupport
+
+    def kept_path():
+        (path,) = (cascade_server.store / "prepared").glob(f"{lmo_ape.object_id}@*.npz")
+        return path
+
+    def kept():
+        return PreparedSupport.load(kept_path())
+
+    data, files = lmo_ape.upload_parts()
+    with cascade_server.client() as c:
+        assert c.post("/objects", data=data, files=files).status_code == 201
+        _pose(c, lmo_ape.object_id, lmo_ape.queries[0])
+    assert kept().grey_box_scale == 0.0
+    cascade_server.env["CAS6D_ESTIMATOR_OPTIONS"] = json.dumps({"grey_surroundings": True})
+    try:
+        cascade_server.restart()
+        with cascade_server.client() as c:
+            check_pose_result(_pose(c, lmo_ape.object_id, lmo_ape.queries[0]))
+        assert kept().grey_box_scale == 1.1 and kept().refine_f8.size
+        written = kept_path().stat().st_mtime_ns
+        cascade_server.restart()
+        with cascade_server.client() as c:
+            _pose(c, lmo_ape.object_id, lmo_ape.queries[0])
+        assert kept_path().stat().st_mtime_ns == written  # read, not rebuilt and rewritten
+    finally:
+        cascade_server.env.pop("CAS6D_ESTIMATOR_OPTIONS")
+        cascade_server.restart()
+        with cascade_server.client() as c:
+            assert c.delete(f"/objects/{lmo_ape.object_id}").status_code == 204
