@@ -4,7 +4,8 @@ The refiner's depth reads the object's surroundings as well as the object (READM
 section, "It is the surroundings."): on LM-O the supports and queries share a cluttered
 scene, and a query read against supports with other surroundings moves the object away.
 Greying everything outside the projected extent box on both sides leaves the object alone
-in each crop.
+in each crop (`CascadeConfig.grey_surroundings`; measured on LM-O below the photos end to
+end, README "Greying the surroundings at run time").
 """
 
 from __future__ import annotations
