@@ -440,9 +440,11 @@ RENDERED_SIDES = {"photos": ((), ()), "rendered supports": (("render",), ()),
 
 def _painted(a, ops: tuple[str, ...], mesh, obj) -> np.ndarray:
     """The photo of BOP annotation `a` after the `RENDERED_SIDES` operations `ops`."""
+    from service.geometry import GREY
+
     image = a.read_image()
     if "grey" in ops:
-        image = np.full_like(image, 128)
+        image = np.full_like(image, GREY)
     if "boxed" in ops:
         image = _outside_box_grey(image, a.K, a.pose, obj)
     if "render" in ops:

@@ -39,10 +39,11 @@ class CascadeConfig:
     fixed_depth_stages: tuple[int, ...] = ()
     # the refiner's support crops (by their known poses) and query crops (by the candidate's
     # pose as the refiner starts) with everything outside the projected extent box set to
-    # grey (`geometry.extent`), its corners moved from the centre by `grey_box_scale`: the
-    # refiner's depth push on LM-O comes from the photos' surroundings (README, "It is the
-    # surroundings.").  Needs the extent box (`ObjectFrame.corners`); the detector and the
-    # selector still see the photos
+    # grey (`geometry.extent`), its corners moved from the centre by `grey_box_scale`, to
+    # take the photos' surroundings out of the refiner's depth (README, "It is the
+    # surroundings"); on the first 50 LM-O queries it scored below the photos, with `cpu-5`
+    # and with a refiner trained on greyed crops (README, "Run 12").  Needs the extent box
+    # (`ObjectFrame.corners`); the detector and the selector still see the photos
     grey_surroundings: bool = False
     grey_box_scale: float = 1.1
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
@@ -75,6 +76,11 @@ class CascadeConfig:
     # the detection check and the box search compare crops (`crop_evidence`); 0: the
     # selector's logits alone
     evidence_trunk_weight: float = 0.0
+
+    def refiner_grey_scale(self, has_box: bool) -> float:
+        """The box scale the refiner's support maps are greyed with for an object with or
+        without an extent box; 0: not greyed."""
+        return self.grey_box_scale if self.grey_surroundings and has_box else 0.0
 
     def __post_init__(self) -> None:
         if self.rank not in RANKS:

@@ -382,13 +382,14 @@ class CascadePipeline:
     def _grey_box(self, prep: PreparedSupport, exact: bool) -> np.ndarray | None:
         """The normalised box outside which the refiner's crops are greyed, or None (off, or
         no extent box).  Cached support maps must have been greyed with the same box."""
-        if not self.cfg.grey_surroundings or not len(prep.box_n):
+        scale = self.cfg.refiner_grey_scale(len(prep.box_n) > 0)
+        if not scale:
             return None
-        if not exact and prep.grey_box_scale != self.cfg.grey_box_scale:
+        if not exact and prep.grey_box_scale != scale:
             raise ValueError(f"the prepared support's refiner maps were greyed with box scale "
                              f"{prep.grey_box_scale} (0: not greyed), the config asks for "
-                             f"{self.cfg.grey_box_scale}; prepare the object again")
-        return prep.grey_box(self.cfg.grey_box_scale)
+                             f"{scale}; prepare the object again")
+        return prep.grey_box(scale)
 
     def appearance(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                    cands: list[Candidate]) -> None:

@@ -186,7 +186,7 @@ def prepare_support(support: SupportSet, runners: StageRunners,
     maps = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
     box_n = (frame.normalise_points(frame.corners) if frame.corners is not None
              else np.zeros((0, 3)))
-    grey_scale = cfg.grey_box_scale if cfg.grey_surroundings and len(box_n) else 0.0
+    grey_scale = cfg.refiner_grey_scale(len(box_n) > 0)
     refine = maps
     if grey_scale:
         greyed = rotated_crops(crops, rotations, size, scaled_box(box_n, grey_scale))

@@ -28,8 +28,7 @@ INITS = ("learned", "template", "template_box")
 
 def _prepared_for(prep: PreparedSupport, cfg: CascadeConfig) -> bool:
     """Whether a kept preparation's refiner maps were greyed as `cfg` asks (or not at all)."""
-    wanted = cfg.grey_box_scale if cfg.grey_surroundings and len(prep.box_n) else 0.0
-    return prep.grey_box_scale == wanted
+    return prep.grey_box_scale == cfg.refiner_grey_scale(len(prep.box_n) > 0)
 
 
 def model_dir() -> Path:
