@@ -53,9 +53,11 @@ from .objects import ObjectLibrary, SynthObject, recolor
 from .render import Lights
 from .scene import (
     Layout,
+    Surroundings,
     _radius_px,
     build_layout,
     place_on_ray,
+    random_surroundings,
     random_view_dir,
     random_view_dirs,
     render_layout,
@@ -118,6 +120,12 @@ class SynthConfig:
     # each support crop outside it at its own pose, as `CascadeConfig.grey_surroundings`
     # with `grey_box_scale` does at run time; 0: the crops as rendered
     refiner_grey_box: float = 0.0
+    # share of object groups photographed in one static scene: 2-4 other objects fixed
+    # around the target in its own frame (`scene.Surroundings`), seen by every support view
+    # and every selector/refiner query of the group from that camera, as LM-O's supports and
+    # queries share one tabletop; the queries' background photo is then one of the capture's
+    # own, and their random distractors are left out.  0: independent clutter per image
+    shared_surroundings: float = 0.0
     support: SupportConfig = field(default_factory=SupportConfig)
     # diagnostics: the target object of group g is targets[g % len] (mesh ids, e.g.
     # "ply:<path>") instead of a draw from the split; the rest of each scene is unchanged.
@@ -252,6 +260,7 @@ class _Group:
     support: SupportData
     sphere: bool
     start_dirs: np.ndarray  # (M,3) dense viewing directions for refiner start views
+    surroundings: Surroundings | None = None  # the group's static scene, if it has one
 
 
 @dataclass
@@ -299,16 +308,21 @@ class _Generator:
             oid = self.lib.sample_id(rng)
             if oid != tid:
                 others.append(self.lib.get(oid))
+        surroundings = None
+        if self.cfg.shared_surroundings > 0:  # its own stream: the other draws stay put
+            scene_rng = self._rng(g, 4)
+            if scene_rng.random() < self.cfg.shared_surroundings:
+                surroundings = random_surroundings(scene_rng, target.up, others)
         sup_rng = self._rng(g, 1)
         n_sup = self.n_support
         if isinstance(n_sup, tuple):  # a random support-set size per object group
             n_sup = int(sup_rng.integers(n_sup[0], n_sup[1] + 1))
         support = make_support(sup_rng, target, n_sup, self.lib.photos, others,
-                               self.cfg.support)
+                               self.cfg.support, surroundings)
         sphere = bool(_support_is_sphere(support))
         start_rng = self._rng(g, 3)
         start_dirs = random_view_dirs(start_rng, target.up, self.cfg.refiner_start_views, sphere)
-        grp = _Group(target, others, support, sphere, start_dirs)
+        grp = _Group(target, others, support, sphere, start_dirs, surroundings)
         self._groups[g] = grp
         if len(self._groups) > self._group_cache:
             self._groups.popitem(last=False)
@@ -348,14 +362,16 @@ class _Generator:
         cfg = self.cfg
         size = w_full.size
         pose_c = w_full.pose_to_crop(pose)
+        n_distractors = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
+        shared = grp.surroundings is not None and bool(grp.support.session_photos)
         lay = build_layout(rng, w_full.K, (size, size), grp.target, pose_c, grp.others,
-                           n_distractors=int(rng.integers(cfg.distractors[0],
-                                                          cfg.distractors[1] + 1)),
+                           n_distractors=0 if shared else n_distractors,
                            occluder_prob=cfg.occluder_prob, max_occlusion=cfg.max_occlusion,
-                           around=True)
+                           around=True, surroundings=grp.surroundings if shared else None)
         lights_c = lights.rotated(w_full.R_align)
         w = w_low or w_full
-        bg = self.lib.photos.background(rng, (w.size, w.size))
+        photo = int(rng.choice(grp.support.session_photos)) if shared else None
+        bg = self.lib.photos.background(rng, (w.size, w.size), photo=photo)
         scene = render_layout(rng, w.K, (w.size, w.size), lay, lights_c, bg, effects=cfg.effects,
                               style=style)
         full = lay.target_mask if lay.target_mask is not None else None

@@ -20,6 +20,8 @@ from service.geometry import (
     CROP_FILL,
     CROP_SIZE,
     apparent_scale,
+    axis_angle_to_matrix,
+    compose,
     crop_intrinsics,
     initial_pose,
     look_at_pose,
@@ -85,6 +87,75 @@ def random_view_dir(rng: np.random.Generator, up: np.ndarray, sphere: bool = Fal
     return random_view_dirs(rng, up, 1, sphere, elev_deg)[0]
 
 
+def _upright(obj_up: np.ndarray, up: np.ndarray, spin: float) -> np.ndarray:
+    """Rotation that turns an object by `spin` about its own `obj_up`, then stands it with
+    `obj_up` along `up`."""
+    a = np.asarray(obj_up, float) / np.linalg.norm(obj_up)
+    b = np.asarray(up, float) / np.linalg.norm(up)
+    axis = np.cross(a, b)
+    sin, cos = float(np.linalg.norm(axis)), float(a @ b)
+    if sin > 1e-9:
+        align = axis_angle_to_matrix(axis / sin * np.arctan2(sin, cos))
+    elif cos > 0:
+        align = np.eye(3)
+    else:  # opposite: half a turn about an axis perpendicular to both
+        p = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        align = axis_angle_to_matrix(p / np.linalg.norm(p) * np.pi)
+    return align @ axis_angle_to_matrix(a * spin)
+
+
+@dataclass
+class Surroundings:
+    """Other objects fixed around the target in the target's own (normalised) frame: one
+    static scene that every support view and query of an object group is photographed in,
+    as in a BOP capture, where the objects next to the target keep their 3D places from
+    view to view.  `poses[i]` maps object i's frame into the target's; `scales[i]` sizes it.
+    """
+
+    objects: list
+    poses: list  # (3,4) each: surrounding object -> target frame
+    scales: list
+
+    def instances(self, target_pose: np.ndarray, near: float = 0.3) -> list[tuple]:
+        """(object, Instance) of each surrounding object seen by a camera in which the target
+        has pose `target_pose`; those within `near` of the camera (or behind it) left out."""
+        out = []
+        for obj, p, s in zip(self.objects, self.poses, self.scales, strict=True):
+            pose = compose(target_pose, p)
+            if pose[2, 3] - s > near:
+                out.append((obj, Instance(obj.mesh, pose, float(s))))
+        return out
+
+    def __len__(self) -> int:
+        return len(self.objects)
+
+
+def random_surroundings(rng: np.random.Generator, up: np.ndarray, others: list[SynthObject],
+                        count: tuple[int, int] = (2, 4)) -> Surroundings:
+    """2-4 objects standing around the target near its equator (about `up`), at gaps of
+    0.1-1.2 target radii, sized 2^U(-0.8, 0.3) of it: a tabletop the cameras circle."""
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    a = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    n = int(rng.integers(count[0], count[1] + 1))
+    base = rng.uniform(0, 2 * np.pi)
+    objs, poses, scales = [], [], []
+    for i in range(n):
+        obj = others[int(rng.integers(len(others)))]
+        s = float(2.0 ** rng.uniform(-0.8, 0.3))
+        th = base + 2 * np.pi * i / n + rng.uniform(-0.5, 0.5)
+        d = 1.0 + s + rng.uniform(0.1, 1.2)
+        h = rng.uniform(-0.4, 0.2) + (s - 1.0) * 0.5  # bottoms roughly level
+        R = (random_rotation(rng) if rng.random() < 0.25
+             else _upright(obj.up, up, rng.uniform(0, 2 * np.pi)))
+        objs.append(obj)
+        poses.append(make_pose(R, d * (np.cos(th) * e1 + np.sin(th) * e2) + h * up))
+        scales.append(s)
+    return Surroundings(objs, poses, scales)
+
+
 @dataclass
 class Layout:
     instances: list[Instance]  # index 0 is the target
@@ -126,12 +197,13 @@ def _overlap_search(mt: np.ndarray, mo: np.ndarray, uv0, direction, r_max: float
 def build_layout(rng: np.random.Generator, K: np.ndarray, size: tuple[int, int],
                  target: SynthObject, target_pose: np.ndarray, others: list[SynthObject], *,
                  n_distractors: int = 2, occluder_prob: float = 0.7, max_occlusion: float = 0.4,
-                 around: bool = False) -> Layout:
+                 around: bool = False, surroundings: Surroundings | None = None) -> Layout:
     """Target + distractors + (maybe) an occluder covering ~U(0.05, max_occlusion) of the target.
 
     `around=True` puts distractors next to the target (crops); otherwise anywhere in the image.
     Distractors whose footprint overlaps the target are pushed behind it, so occlusion of the
-    target comes from the occluder only.
+    target comes from the occluder only.  `surroundings` adds the group's static scene as seen
+    from this camera (role "surrounding"; these may stand in front of the target).
     """
     W, H = size
     t_inst = Instance(target.mesh, target_pose, 1.0)
@@ -140,6 +212,11 @@ def build_layout(rng: np.random.Generator, K: np.ndarray, size: tuple[int, int],
     t_depth = float(np.linalg.norm(target_pose[:, 3]))
     r_t = _radius_px(t_s)
     lay = Layout([t_inst], ["target"], [target.id])
+    if surroundings is not None:
+        for obj, inst in surroundings.instances(target_pose):
+            lay.instances.append(inst)
+            lay.roles.append("surrounding")
+            lay.object_ids.append(obj.id)
     pool = others if others else [target]
     for _ in range(n_distractors):
         obj = pool[int(rng.integers(len(pool)))]
@@ -202,7 +279,7 @@ def render_layout(rng: np.random.Generator, K: np.ndarray, size: tuple[int, int]
     r = render(K, size, layout.instances, lights)
     img = composite(r.rgb, r.ids, background, bbox=union_box(r.bboxes))
     out = camera_effects(rng, img, effects, style)
-    if "occluder" not in layout.roles:
+    if "occluder" not in layout.roles and "surrounding" not in layout.roles:
         full = r.ids == 0  # distractors never overlap the target unless fully behind it
     elif layout.target_mask is not None and layout.target_mask.shape == r.ids.shape:
         full = layout.target_mask

@@ -35,7 +35,7 @@ from service.support import SupportSet, SupportView
 from .augment import CameraStyle, EffectConfig, random_lights
 from .objects import SynthObject
 from .photos import PhotoBank
-from .scene import build_layout, random_view_dirs, render_layout
+from .scene import Surroundings, build_layout, random_view_dirs, render_layout
 
 
 def view_directions(poses) -> np.ndarray:
@@ -101,7 +101,9 @@ class SupportData:
 
 def make_support(rng: np.random.Generator, obj: SynthObject, n_views: int, photos: PhotoBank,
                  others: list[SynthObject] | None = None,
-                 cfg: SupportConfig | None = None) -> SupportData:
+                 cfg: SupportConfig | None = None,
+                 surroundings: Surroundings | None = None) -> SupportData:
+    """`surroundings`: the static scene every view sees (then no per-view clutter)."""
     cfg = cfg or SupportConfig()
     up = obj.up
     sphere = rng.random() < cfg.sphere_prob
@@ -128,11 +130,12 @@ def make_support(rng: np.random.Generator, obj: SynthObject, n_views: int, photo
         f = object_crop(crop_intrinsics(1.0, side), pose, size=s_obj).K[0, 0]
         K = crop_intrinsics(f, side)
         K[:2, 2] += rng.normal(0, 0.02 * side, 2)
-        clutter = others and rng.random() < cfg.clutter_prob
+        clutter = others and rng.random() < cfg.clutter_prob and surroundings is None
         lay = build_layout(rng, K, (side, side), obj, pose, others or [],
                            n_distractors=int(rng.integers(1, 3)) if clutter else 0,
                            occluder_prob=0.5 if clutter else 0.0,
-                           max_occlusion=cfg.max_occlusion, around=True)
+                           max_occlusion=cfg.max_occlusion, around=True,
+                           surroundings=surroundings)
         lights = lights_obj.rotated(pose[:, :3])
         bg = photos.background(rng, (side, side), photo=int(rng.choice(session_photos)))
         scene = render_layout(rng, K, (side, side), lay, lights, bg, effects=cfg.effects,

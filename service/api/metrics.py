@@ -116,7 +116,9 @@ class Metrics:
                                 "pose request stage durations (from timing_ms)", ("stage",),
                                 max_series=MAX_STAGE_LABELS)
         self.builds = Histogram("cas6d_estimator_build_duration_seconds",
-                                "time to prepare an estimator for an object", ("trigger",))
+                                "time to prepare an estimator for an object, by trigger: upload, "
+                                "lazy (first use), disk (kept preparation read) or stale (kept "
+                                "preparation made for other settings, rebuilt)", ("trigger",))
         self.poses = Counter("cas6d_pose_results_total", "pose requests by outcome", ("found",))
         self.gauges: list[Gauge] = []
 

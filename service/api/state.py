@@ -174,7 +174,11 @@ class Service:
                 p.unlink()
 
     def prepare(self, support: SupportSet, trigger: str, prepared_data=None) -> Prepared:
-        """Build the configured estimator; failures -> 422 (the support set is unusable)."""
+        """Build the configured estimator; failures -> 422 (the support set is unusable).
+
+        `trigger` labels the build metric ("upload", "lazy", "disk"); a kept preparation
+        that the estimator would not use (made for other settings) is counted as "stale",
+        since the estimator rebuilt it rather than read it."""
         if self.estimator_error:
             raise ApiProblem(503, self.estimator_error, [("estimator", self.estimator_error)],
                              slug="not-ready", title="Service not ready",
@@ -198,6 +202,8 @@ class Service:
             raise ApiProblem(422, msg, [("manifest.views", msg)],
                              slug="unusable-support-set", title="Unusable support set") from exc
         ms = (time.perf_counter() - t0) * 1000.0
+        if prepared_data is not None and getattr(est, "prepared", None) is not prepared_data:
+            trigger = "stale"
         self.metrics.builds.observe(ms / 1000.0, trigger)
         return Prepared(est, ms)
 

@@ -61,8 +61,9 @@ def test_cascade_prepared_support_survives_restart(cascade_server, lmo_ape):
 
 def test_a_kept_preparation_for_other_settings_is_rebuilt_and_kept(cascade_server, lmo_ape):
     """Restarted with `grey_surroundings` on, the server does not serve the kept
-    preparation (its refiner maps are the photos'): it rebuilds it and keeps the rebuilt
-    one in its place, so the next restart reads it from disk."""
+    preparation (its refiner maps are the photos'): it rebuilds it (a "stale" build in the
+    metrics) and keeps the rebuilt one in its place, so the next restart reads it from
+    disk."""
     import json
 
     from service.cascade import PreparedSupport
@@ -84,11 +85,14 @@ def test_a_kept_preparation_for_other_settings_is_rebuilt_and_kept(cascade_serve
         cascade_server.restart()
         with cascade_server.client() as c:
             check_pose_result(_pose(c, lmo_ape.object_id, lmo_ape.queries[0]))
+            metrics = c.get("/metrics").text
+        assert 'trigger="stale"' in metrics and 'trigger="disk"' not in metrics
         assert kept().grey_box_scale == 1.1 and kept().refine_f8.size
         written = kept_path().stat().st_mtime_ns
         cascade_server.restart()
         with cascade_server.client() as c:
             _pose(c, lmo_ape.object_id, lmo_ape.queries[0])
+            assert 'trigger="disk"' in c.get("/metrics").text
         assert kept_path().stat().st_mtime_ns == written  # read, not rebuilt and rewritten
     finally:
         cascade_server.env.pop("CAS6D_ESTIMATOR_OPTIONS")
