@@ -518,14 +518,47 @@ PHOTO_EDITS = {"none": lambda img, rng: img, "blur 1 px": _edit_blur, "sharpen":
 
 
 def _true_pose_drift(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
-                     truth: np.ndarray) -> list[float]:
+                     truth: np.ndarray, exclude=()) -> list[float]:
     """The true pose (normalised frame) chained through every stage: each stage's log2
-    depth change from it."""
+    depth change from it (`exclude`: support views the refiner may not read)."""
     from service.cascade.pipeline import Candidate
 
     c = Candidate(-1, 0.0, float("nan"), truth, [truth])
-    pipe.refine(prep, image, K, [c], len(pipe.runners.refiner_sizes))
+    pipe.refine(prep, image, K, [c], len(pipe.runners.refiner_sizes), exclude_views=exclude)
     return [_log2_depth_change(p, truth) for p in c.stage_poses[1:]]
+
+
+# the refiner settings of the support-drift table: all outputs of every stage, and stage 1
+# turning the pose only (the `init=template` hybrid's)
+SUPPORT_DRIFT_SETTINGS = {"all stages": CascadeConfig(),
+                          "rotation_only_stages=[1]": CascadeConfig(rotation_only_stages=(1,))}
+
+
+def support_drift(model, root: str, objects, shots: int, limit: int, skip: int = 0,
+                  settings=tuple(SUPPORT_DRIFT_SETTINGS)) -> list[dict]:
+    """The refiner's depth drift from the true pose on the support photos themselves (each
+    refined as a query with itself left out of the refiner's references) against the drift
+    on the LM-O queries: whether a query-free reading of the support set shows the push the
+    queries get (`CascadeConfig.depth_calibration_views` divides it out).  Per object,
+    setting and side, the median log2 depth change after each stage."""
+    rows = []
+    for name in settings:
+        cfg = SUPPORT_DRIFT_SETTINGS[name]
+        for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip,
+                                                  cfg):
+            frame = task.support.frame
+            sides = {
+                "supports (each left out)": [
+                    _true_pose_drift(pipe, prep, v.image, v.K, frame.normalise_pose(v.pose),
+                                     [i]) for i, v in enumerate(task.support.views)],
+                "queries": [_true_pose_drift(pipe, prep, q.read_image(), q.K,
+                                             frame.normalise_pose(q.pose))
+                            for q in task.queries]}
+            for side, drift in sides.items():
+                d = np.asarray(drift)
+                rows.append({"object": obj, "setting": name, "side": side, "n": len(d),
+                             "median_depth_change_log2": np.median(d, 0).tolist()})
+    return rows
 
 
 # visible-fraction bands (BOP visib_fract) of the drift table, [lo, hi)
@@ -652,6 +685,10 @@ def main(argv=None) -> None:
     ap.add_argument("--drift-by-visibility", action="store_true",
                     help="also the depth drift from the true LM-O pose per visible-fraction "
                          "band (visib_fract), and its rank correlation with the visible share")
+    ap.add_argument("--support-drift", action="store_true",
+                    help="also the depth drift from the true pose on the support photos (each "
+                         "left out of its own references) against the queries', with every "
+                         "stage applied and with stage 1 turning the pose only")
     ap.add_argument("--synthetic-translation", type=int, default=0, metavar="GROUPS",
                     help="also the translation table on this many held-out synthetic objects "
                          "(--per-group queries each), once per --synth-translation setting")
@@ -775,13 +812,20 @@ def main(argv=None) -> None:
                    _signed(r["median_depth_change_log2_last"]),
                    "-" if r["rank_corr_stage1"] is None else f"{r['rank_corr_stage1']:+.2f}"]
                   for r in vis])
+    sup = support_drift(lmo_model, args.lmo, objects, args.shots, args.limit,
+                        args.skip) if args.support_drift else []
+    _print_table(["object", "refiner", "refined photos", "n",
+                  "median depth change from the true pose (log2), stage 1 / 2 / 3"],
+                 [[r["object"], r["setting"], r["side"], r["n"],
+                   " / ".join(f"{x:+.3f}" for x in r["median_depth_change_log2"])]
+                  for r in sup])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
                        "detector": det, "selector": sel, "framing": frame,
                        "translation": trans, "photo_edits": edits,
-                       "drift_by_visibility": vis}, f, indent=1)
+                       "drift_by_visibility": vis, "support_drift": sup}, f, indent=1)
 
 
 if __name__ == "__main__":

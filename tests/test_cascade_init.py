@@ -203,3 +203,59 @@ def test_grey_surroundings_needs_maps_greyed_alike(lmo_query):
     assert _build(support, prepared=rebuilt, grey_surroundings=True).prepared is rebuilt
     with pytest.raises(ValueError, match="grey_box_scale"):
         CascadeConfig(grey_box_scale=0.0)
+
+
+def test_nearest_views_leave_out_the_excluded_views():
+    """The refiner's references are the views nearest in direction, nearest first; an
+    excluded view (a support photo refined as a query) is skipped, the next one taken."""
+    from types import SimpleNamespace
+
+    from service.cascade.pipeline import nearest_views
+    from service.geometry import look_at_pose
+
+    dirs = np.array([[0, 0, 1], [0, 0.3, 1], [0, 1, 0.1], [1, 0, -0.5], [0, 0.6, 1.0]], float)
+    prep = SimpleNamespace(view_dirs=dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+    pose = look_at_pose(np.array([0.0, 0.0, 5.0]), up=(0.0, 1.0, 0.0))
+    np.testing.assert_array_equal(nearest_views(prep, pose, 3), [0, 1, 4])
+    np.testing.assert_array_equal(nearest_views(prep, pose, 3, [0]), [1, 4, 2])
+    np.testing.assert_array_equal(nearest_views(prep, pose, 2, [1, 4]), [0, 2])
+
+
+def test_depth_calibration_divides_out_the_support_photos_drift(lmo_query):
+    """depth_calibration_views=4: the first 4 support photos of the FPS order are refined
+    from their known poses, each left out of its own references; the median of their log2
+    depth changes is taken off every refined pose along its ray, so the answer is the
+    uncalibrated one with the same rotation and the object centre's camera position scaled
+    by 2^-bias (the last stage's pose too)."""
+    from service.cascade.pipeline import Candidate
+    from service.estimators import EstimatorOptions, build_estimator
+
+    support, image, K = lmo_query
+
+    def build(**extra):
+        return build_estimator("cascade", support, EstimatorOptions(top_k=1, extra=extra))
+
+    plain, cal = build(), build(depth_calibration_views=4)
+    assert plain.depth_bias == 0.0 and len(cal.depth_drift) == 4
+    assert cal.depth_bias == float(np.median(cal.depth_drift)) and cal.depth_bias != 0.0
+    i = int(cal.prepared.order[0])
+    truth = support.frame.normalise_pose(support.views[i].pose)
+    c = Candidate(i, 0.0, float("nan"), truth.copy(), [truth])
+    cal.pipeline.refine(cal.prepared, support.views[i].image, support.views[i].K, [c], 3,
+                        exclude_views=[i])
+    assert cal.depth_drift[0] == pytest.approx(
+        np.log2(np.linalg.norm(c.pose[:, 3]) / np.linalg.norm(truth[:, 3])), abs=1e-9)
+
+    a, b = plain.estimate(image, K), cal.estimate(image, K)
+    frame = support.frame
+    pa, pb = frame.normalise_pose(a.pose), frame.normalise_pose(b.pose)
+    np.testing.assert_allclose(pb[:, :3], pa[:, :3], atol=1e-9)
+    np.testing.assert_allclose(pb[:, 3], pa[:, 3] * 2.0 ** -cal.depth_bias, rtol=1e-9)
+    np.testing.assert_allclose(frame.normalise_pose(b.stage_poses[-1]), pb, atol=1e-9)
+
+
+def test_bad_depth_calibration_is_refused():
+    from service.cascade import CascadeConfig
+
+    with pytest.raises(ValueError, match="depth_calibration_views"):
+        CascadeConfig(depth_calibration_views=-1)

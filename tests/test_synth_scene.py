@@ -108,3 +108,16 @@ def test_shared_surroundings_change_the_photos_and_nothing_else():
     np.testing.assert_array_equal(a.pose_init, b.pose_init)
     assert not np.array_equal(ga.support.images[0], gb.support.images[0])
     assert not np.array_equal(a.query, b.query)
+
+
+def test_detector_scenes_show_the_same_surroundings():
+    """A detector query of a shared-scene group shows the group's surroundings and no random
+    distractors, on one of the capture's background photos."""
+    small = SynthConfig(group_size=4, detector_views=8, shared_surroundings=1.0)
+    gen = make_generator("detector", 5, small)
+    s = gen(1)
+    assert s.n_distractors == 0 and np.all(s.distractor_boxes == -1)
+    assert 2 <= len(gen.group(0).surroundings) <= 4
+    plain = make_generator("detector", 5, replace(small, shared_surroundings=0.0))(1)
+    np.testing.assert_array_equal(s.pose, plain.pose)
+    assert not np.array_equal(s.image, plain.image)

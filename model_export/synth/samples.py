@@ -122,7 +122,7 @@ class SynthConfig:
     refiner_grey_box: float = 0.0
     # share of object groups photographed in one static scene: 2-4 other objects fixed
     # around the target in its own frame (`scene.Surroundings`), seen by every support view
-    # and every selector/refiner query of the group from that camera, as LM-O's supports and
+    # and every query of the group from that camera, as LM-O's supports and
     # queries share one tabletop; the queries' background photo is then one of the capture's
     # own, and their random distractors are left out.  0: independent clutter per image
     shared_surroundings: float = 0.0
@@ -433,20 +433,25 @@ class DetectorGenerator(_Generator):
         roll = np.radians(rng.uniform(-cfg.detector_inplane_deg, cfg.detector_inplane_deg))
         pose = self._query_pose(rng, K, grp, scale, roll)
         nd = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
-        lay = build_layout(rng, K, (S, S), grp.target, pose, grp.others, n_distractors=nd,
-                           occluder_prob=cfg.occluder_prob, max_occlusion=cfg.max_occlusion)
         session = grp.support.session_photos
-        photo = (int(rng.choice(session)) if session and rng.random() < cfg.detector_session_bg
-                 else None)
+        shared = grp.surroundings is not None and bool(session)
+        nd = 0 if shared else nd
+        lay = build_layout(rng, K, (S, S), grp.target, pose, grp.others,
+                           n_distractors=nd, occluder_prob=cfg.occluder_prob,
+                           max_occlusion=cfg.max_occlusion,
+                           surroundings=grp.surroundings if shared else None)
+        photo = (int(rng.choice(session)) if shared or (
+            session and rng.random() < cfg.detector_session_bg) else None)
         bg = self.lib.photos.background(rng, (S, S), photo=photo)
         scene = render_layout(rng, K, (S, S), lay, self._query_lights(rng), bg,
                               effects=cfg.effects, style=CameraStyle.random(rng))
         mesh = grp.target.mesh
         dboxes = -np.ones((cfg.distractors[1], 4))
-        for k, (inst, role) in enumerate(zip(lay.instances, lay.roles, strict=True)):
+        j = 0
+        for inst, role in zip(lay.instances, lay.roles, strict=True):
             if role == "distractor":
-                j = k - 1
-                dboxes[j] = box_of(project(K, transform_points(inst.pose, inst.mesh.vertices
+                j += 1
+                dboxes[j - 1] = box_of(project(K, transform_points(inst.pose, inst.mesh.vertices
                                                                * inst.scale)))
         mask = scene.ids == 0
         return DetectorSample(

@@ -46,6 +46,12 @@ class CascadeConfig:
     # (`ObjectFrame.corners`); the detector and the selector still see the photos
     grey_surroundings: bool = False
     grey_box_scale: float = 1.1
+    # depth self-calibration on the support set: > 0 refines this many support photos (FPS
+    # order) from their known poses, each with itself left out of the refiner's references,
+    # and divides every refined pose's distance by 2^(the median log2 depth change they
+    # showed).  On LM-O the refiner pushes the object further by a share that its support
+    # photos show too (README, "Depth calibrated on the support set"); 0: off
+    depth_calibration_views: int = 0
     # best of K: by agreement of the refined rotations ("consensus", `ranking.py`: a
     # Gaussian kernel of width `consensus_deg` weighted by the selector's probabilities),
     # in the order the candidates came in, the selector's score or the initialiser's own
@@ -103,6 +109,9 @@ class CascadeConfig:
         if not (np.isfinite(self.grey_box_scale) and self.grey_box_scale > 0):
             raise ValueError(f"option grey_box_scale must be a number > 0, got "
                              f"{self.grey_box_scale!r}")
+        if self.depth_calibration_views < 0:
+            raise ValueError(f"option depth_calibration_views must be >= 0, got "
+                             f"{self.depth_calibration_views!r}")
         if self.appearance_views < 1:
             raise ValueError(f"option appearance_views must be >= 1, got "
                              f"{self.appearance_views!r}")

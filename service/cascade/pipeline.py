@@ -324,7 +324,10 @@ class CascadePipeline:
         return Detection(centre, scale, det.score, det.logit)
 
     def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-               cands: list[Candidate], stages: int) -> None:
+               cands: list[Candidate], stages: int, exclude_views=()) -> None:
+        """Move each candidate's pose through `stages` refiner stages (in place).
+        `exclude_views`: support views the refiner may not read (a support photo refined
+        as a query must not be its own reference)."""
         size, n_sup = self.cfg.crop_size, self.cfg.refiner_supports
         exact = self.cfg.align == "exact"
         box = self._grey_box(prep, exact)
@@ -340,7 +343,7 @@ class CascadePipeline:
         crops = prep.crops
         s_Ks, s_poses, s_imgs, s_idx = [], [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
-            near = nearest_views(prep, c.pose, n_sup)
+            near = nearest_views(prep, c.pose, n_sup, exclude_views)
             vk, pk = [], []
             for j in near:
                 angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
@@ -415,13 +418,33 @@ class CascadePipeline:
             c.appearance = max(float(unit_cosine(m, prep.unit_t16[j, up][None, None])[0, 0])
                                for m, j in zip(maps, views, strict=True))
 
+    def support_depth_drift(self, prep: PreparedSupport, views, stages: int | None = None
+                            ) -> np.ndarray:
+        """(n,) log2 depth change of the refiner's last stage from each support photo's known
+        pose, the photo refined as a query with itself left out of its references.  `views`:
+        (index in the support set, image, K, normalised pose) per photo.  The refiner's
+        systematic depth error on photos of this object, in these surroundings, read where
+        the truth is known."""
+        stages = self.cfg.stages if stages is None else stages
+        stages = min(stages, len(self.runners.refiner_sizes))
+        out = []
+        for i, image, K, pose in views:
+            pose = np.asarray(pose, float)
+            c = Candidate(int(i), 0.0, float("nan"), pose.copy(), [pose])
+            self.refine(prep, image, np.asarray(K, float), [c], stages, exclude_views=[i])
+            out.append(float(np.log2(np.linalg.norm(c.pose[:, 3]) / np.linalg.norm(pose[:, 3]))))
+        return np.asarray(out)
+
     # ---- whole query ----
     def run(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, *,
             top_k: int | None = None, stages: int | None = None,
-            prior_pose: np.ndarray | None = None, box: Detection | None = None) -> dict:
+            prior_pose: np.ndarray | None = None, box: Detection | None = None,
+            depth_bias: float = 0.0) -> dict:
         """Returns {'detection', 'candidates' (best first), 'timing_ms'}; poses normalised.
         `box`: the object's centre and scale found by another detector; the selector takes
-        its views on that box's crop (no detection, check or search)."""
+        its views on that box's crop (no detection, check or search).  `depth_bias`: the
+        refiner's log2 depth drift on this object (`support_depth_drift`), taken off every
+        refined pose along its ray (the last stage's pose is reported so corrected)."""
         t0 = time.perf_counter()
         timing = {}
         top_k = top_k or self.cfg.top_k
@@ -453,6 +476,10 @@ class CascadePipeline:
         t2 = time.perf_counter()
         if stages > 0:
             self.refine(prep, image, K, cands, stages)
+            if depth_bias:
+                for c in cands:
+                    c.pose = depth_scaled(c.pose, -depth_bias)
+                    c.stage_poses[-1] = c.pose
         timing["refiner"] = _ms(t2)
         if self.cfg.rank == "consensus":
             order = consensus_order(np.stack([c.pose[:, :3] for c in cands]),
@@ -476,11 +503,24 @@ class CascadePipeline:
         return int(np.argmin(np.abs(prep.rotations)))
 
 
-def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int) -> np.ndarray:
+def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int, exclude=()) -> np.ndarray:
     """The `n` support views whose viewing directions are nearest the camera's of a
-    normalised pose, nearest first (the refiner's supports, the appearance's references)."""
+    normalised pose, nearest first (the refiner's supports, the appearance's references),
+    leaving out the views in `exclude`."""
     d = camera_center(pose)
-    return np.argsort(-(prep.view_dirs @ (d / np.linalg.norm(d))))[:n]
+    cos = prep.view_dirs @ (d / np.linalg.norm(d))
+    order = np.argsort(-cos)
+    if len(exclude):
+        order = order[~np.isin(order, np.asarray(exclude, int))]
+    return order[:n]
+
+
+def depth_scaled(pose: np.ndarray, log2_factor: float) -> np.ndarray:
+    """The pose moved along its viewing ray to 2^log2_factor times its distance (the object
+    centre projects where it did; rotation kept)."""
+    out = np.array(pose, float)
+    out[:, 3] *= 2.0 ** log2_factor
+    return out
 
 
 def _ms(t: float) -> float:

@@ -73,6 +73,8 @@ class CascadeEstimator(Estimator):
                                                   base.evidence_trunk_weight)),
             grey_surroundings=bool(extra.get("grey_surroundings", base.grey_surroundings)),
             grey_box_scale=float(extra.get("grey_box_scale", base.grey_box_scale)),
+            depth_calibration_views=int(extra.get("depth_calibration_views",
+                                                  base.depth_calibration_views)),
         )
         self.pipeline = CascadePipeline(self.runners, cfg)
         self.prepared = extra.get("prepared")
@@ -82,6 +84,11 @@ class CascadeEstimator(Estimator):
         # K initial poses and the learned refiner takes over; init="template_box": only its
         # box (detection + local search), the learned selector picks the views on it
         # (init="learned", the default: the learned detector, check and search)
+        self.depth_bias, self.depth_drift = 0.0, np.zeros(0)
+        if cfg.depth_calibration_views and cfg.stages:
+            self.depth_drift = self.pipeline.support_depth_drift(
+                self.prepared, self._calibration_views(support, cfg.depth_calibration_views))
+            self.depth_bias = float(np.median(self.depth_drift))
         self.init = extra.get("init", "learned")
         if self.init not in INITS:
             raise ValueError(f"option init must be one of {', '.join(map(repr, INITS))}, got "
@@ -92,6 +99,14 @@ class CascadeEstimator(Estimator):
 
             self.initialiser = NearestViewEstimator(support, EstimatorOptions(
                 top_k=self.options.top_k, extra=dict(extra.get("template_options", {}))))
+
+    def _calibration_views(self, support, n: int) -> list[tuple]:
+        """(index, image, K, normalised pose) of the first `n` support photos in the
+        preparation's FPS order of viewing directions, so the calibration sees the object
+        all round."""
+        poses = support.normalised_poses()
+        return [(int(i), support.views[i].image, support.views[i].K, poses[i])
+                for i in self.prepared.order[:n]]
 
     def make_runners(self) -> StageRunners:
         raise NotImplementedError
@@ -122,7 +137,7 @@ class CascadeEstimator(Estimator):
                                 for c in first.candidates])
         out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
                                 top_k=self.options.top_k, stages=self.options.stages,
-                                prior_pose=prior_n, box=box)
+                                prior_pose=prior_n, box=box, depth_bias=self.depth_bias)
         cands = out["candidates"]
         best = cands[0]
         det = out["detection"]

@@ -183,3 +183,23 @@ def test_grey_surroundings_reach_the_translation_table(runners, rows):
     assert [(r["start"], r["stage"]) for r in out] == [(r["start"], r["stage"]) for r in rows]
     assert max(abs(a["median_depth_change_log2"] - b["median_depth_change_log2"])
                for a, b in zip(out, rows, strict=True)) > 1e-3
+
+
+def test_support_drift_reads_the_support_photos_and_the_queries(runners):
+    """The support-drift table: per setting, a row of the support photos (each refined with
+    itself left out of the refiner's references) and one of the queries, whose drift with
+    every stage applied is the translation table's from the true pose; with stage 1 turning
+    the pose only, stage 1 leaves the depth as it was on both sides."""
+    from model_export.diagnose import support_drift
+
+    table = support_drift(runners, str(LMO), [12], 16, 3)
+    assert [(r["setting"], r["side"]) for r in table] == [
+        ("all stages", "supports (each left out)"), ("all stages", "queries"),
+        ("rotation_only_stages=[1]", "supports (each left out)"),
+        ("rotation_only_stages=[1]", "queries")]
+    assert table[0]["n"] == 16 and table[1]["n"] == 3
+    assert table[2]["median_depth_change_log2"][0] == 0.0
+    assert table[3]["median_depth_change_log2"][0] == 0.0
+    same = translation_response(runners, str(LMO), [12], 16, 3)
+    assert table[1]["median_depth_change_log2"] == pytest.approx(
+        [_row(same, "true", s)["median_depth_change_log2"] for s in (1, 2, 3)], abs=1e-5)
