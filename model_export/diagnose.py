@@ -41,6 +41,7 @@ from service.cascade.config import refiner_matching
 from service.cascade.pipeline import (
     CascadePipeline,
     Detection,
+    log2_depth_change,
     resize_for_detection,
     stack_grids,
     stage_inputs,
@@ -325,11 +326,6 @@ TRANSLATION_STARTS = (("true", 0.0, 0.0), ("depth -0.15", -0.15, 0.0),
                       ("depth +0.15", 0.15, 0.0), ("x -0.2", 0.0, -0.2), ("x +0.2", 0.0, 0.2))
 
 
-def _log2_depth_change(pose: np.ndarray, start: np.ndarray) -> float:
-    """How far `pose` moved from `start` along the ray, log2 of the distance ratio."""
-    return float(np.log2(np.linalg.norm(pose[:, 3]) / np.linalg.norm(start[:, 3])))
-
-
 def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
                        truth: np.ndarray, moves: dict) -> None:
     """Chain the `TRANSLATION_STARTS` built from the true pose `truth` (normalised frame)
@@ -347,7 +343,7 @@ def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.nda
     pipe.refine(prep, image, K, cands, len(pipe.runners.refiner_sizes))
     for (name, _, _), c, p in zip(TRANSLATION_STARTS, cands, starts, strict=True):
         moves.setdefault(name, []).append(
-            [(_log2_depth_change(s, p), (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3])
+            [(log2_depth_change(s, p), (s[0, 3] / s[2, 3] - p[0, 3] / p[2, 3]) * p[2, 3])
              for s in c.stage_poses[1:]])
 
 
@@ -521,11 +517,8 @@ def _true_pose_drift(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarr
                      truth: np.ndarray, exclude=()) -> list[float]:
     """The true pose (normalised frame) chained through every stage: each stage's log2
     depth change from it (`exclude`: support views the refiner may not read)."""
-    from service.cascade.pipeline import Candidate
-
-    c = Candidate(-1, 0.0, float("nan"), truth, [truth])
-    pipe.refine(prep, image, K, [c], len(pipe.runners.refiner_sizes), exclude_views=exclude)
-    return [_log2_depth_change(p, truth) for p in c.stage_poses[1:]]
+    return pipe.true_pose_drift(prep, image, K, truth, len(pipe.runners.refiner_sizes),
+                                exclude)
 
 
 # the refiner settings of the support-drift table: all outputs of every stage, and stage 1

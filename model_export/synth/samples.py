@@ -262,6 +262,12 @@ class _Group:
     start_dirs: np.ndarray  # (M,3) dense viewing directions for refiner start views
     surroundings: Surroundings | None = None  # the group's static scene, if it has one
 
+    @property
+    def shared(self) -> bool:
+        """Whether queries are photographed in the group's static scene (its surroundings,
+        on one of the capture's background photos)."""
+        return self.surroundings is not None and bool(self.support.session_photos)
+
 
 @dataclass
 class CropRender:
@@ -363,7 +369,7 @@ class _Generator:
         size = w_full.size
         pose_c = w_full.pose_to_crop(pose)
         n_distractors = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
-        shared = grp.surroundings is not None and bool(grp.support.session_photos)
+        shared = grp.shared
         lay = build_layout(rng, w_full.K, (size, size), grp.target, pose_c, grp.others,
                            n_distractors=0 if shared else n_distractors,
                            occluder_prob=cfg.occluder_prob, max_occlusion=cfg.max_occlusion,
@@ -434,7 +440,7 @@ class DetectorGenerator(_Generator):
         pose = self._query_pose(rng, K, grp, scale, roll)
         nd = int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))
         session = grp.support.session_photos
-        shared = grp.surroundings is not None and bool(session)
+        shared = grp.shared
         nd = 0 if shared else nd
         lay = build_layout(rng, K, (S, S), grp.target, pose, grp.others,
                            n_distractors=nd, occluder_prob=cfg.occluder_prob,
@@ -447,12 +453,11 @@ class DetectorGenerator(_Generator):
                               effects=cfg.effects, style=CameraStyle.random(rng))
         mesh = grp.target.mesh
         dboxes = -np.ones((cfg.distractors[1], 4))
-        j = 0
-        for inst, role in zip(lay.instances, lay.roles, strict=True):
-            if role == "distractor":
-                j += 1
-                dboxes[j - 1] = box_of(project(K, transform_points(inst.pose, inst.mesh.vertices
-                                                               * inst.scale)))
+        distractors = [inst for inst, role in zip(lay.instances, lay.roles, strict=True)
+                       if role == "distractor"]
+        for j, inst in enumerate(distractors):
+            dboxes[j] = box_of(project(K, transform_points(inst.pose,
+                                                           inst.mesh.vertices * inst.scale)))
         mask = scene.ids == 0
         return DetectorSample(
             image=scene.image, K=K, pose=pose,

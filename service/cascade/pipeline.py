@@ -418,6 +418,19 @@ class CascadePipeline:
             c.appearance = max(float(unit_cosine(m, prep.unit_t16[j, up][None, None])[0, 0])
                                for m, j in zip(maps, views, strict=True))
 
+    def true_pose_drift(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
+                        truth: np.ndarray, stages: int | None = None,
+                        exclude_views=()) -> list[float]:
+        """Each stage's log2 depth change (`log2_depth_change`) of the known pose `truth`
+        (normalised frame) chained through `stages` refiner stages: from the truth any
+        change is the refiner's drift."""
+        stages = self.cfg.stages if stages is None else stages
+        stages = min(stages, len(self.runners.refiner_sizes))
+        truth = np.asarray(truth, float)
+        c = Candidate(-1, 0.0, float("nan"), truth, [truth])
+        self.refine(prep, image, np.asarray(K, float), [c], stages, exclude_views)
+        return [log2_depth_change(p, truth) for p in c.stage_poses[1:]]
+
     def support_depth_drift(self, prep: PreparedSupport, views, stages: int | None = None
                             ) -> np.ndarray:
         """(n,) log2 depth change of the refiner's last stage from each support photo's known
@@ -425,15 +438,8 @@ class CascadePipeline:
         (index in the support set, image, K, normalised pose) per photo.  The refiner's
         systematic depth error on photos of this object, in these surroundings, read where
         the truth is known."""
-        stages = self.cfg.stages if stages is None else stages
-        stages = min(stages, len(self.runners.refiner_sizes))
-        out = []
-        for i, image, K, pose in views:
-            pose = np.asarray(pose, float)
-            c = Candidate(int(i), 0.0, float("nan"), pose.copy(), [pose])
-            self.refine(prep, image, np.asarray(K, float), [c], stages, exclude_views=[i])
-            out.append(float(np.log2(np.linalg.norm(c.pose[:, 3]) / np.linalg.norm(pose[:, 3]))))
-        return np.asarray(out)
+        return np.asarray([self.true_pose_drift(prep, image, K, pose, stages, [i])[-1]
+                           for i, image, K, pose in views])
 
     # ---- whole query ----
     def run(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, *,
@@ -513,6 +519,11 @@ def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int, exclude=()) -
     if len(exclude):
         order = order[~np.isin(order, np.asarray(exclude, int))]
     return order[:n]
+
+
+def log2_depth_change(pose: np.ndarray, start: np.ndarray) -> float:
+    """How far `pose` moved from `start` along the ray, log2 of the distance ratio."""
+    return float(np.log2(np.linalg.norm(pose[:, 3]) / np.linalg.norm(start[:, 3])))
 
 
 def depth_scaled(pose: np.ndarray, log2_factor: float) -> np.ndarray:

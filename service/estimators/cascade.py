@@ -80,15 +80,15 @@ class CascadeEstimator(Estimator):
         self.prepared = extra.get("prepared")
         if self.prepared is None or not _prepared_for(self.prepared, cfg):
             self.prepared = prepare_support(support, self.runners, cfg)
-        # init="template": the classical detector + retrieval of `nearest-view` proposes the
-        # K initial poses and the learned refiner takes over; init="template_box": only its
-        # box (detection + local search), the learned selector picks the views on it
-        # (init="learned", the default: the learned detector, check and search)
         self.depth_bias, self.depth_drift = 0.0, np.zeros(0)
         if cfg.depth_calibration_views and cfg.stages:
             self.depth_drift = self.pipeline.support_depth_drift(
                 self.prepared, self._calibration_views(support, cfg.depth_calibration_views))
             self.depth_bias = float(np.median(self.depth_drift))
+        # init="template": the classical detector + retrieval of `nearest-view` proposes the
+        # K initial poses and the learned refiner takes over; init="template_box": only its
+        # box (detection + local search), the learned selector picks the views on it
+        # (init="learned", the default: the learned detector, check and search)
         self.init = extra.get("init", "learned")
         if self.init not in INITS:
             raise ValueError(f"option init must be one of {', '.join(map(repr, INITS))}, got "

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .poses import transform_points
+from .poses import project, transform_points
 
 GREY = 128  # the value surroundings are set to (mid-grey, as the rendered-object diagnosis)
 
@@ -42,7 +42,7 @@ def hull_mask(shape: tuple[int, int], K: np.ndarray, pose: np.ndarray,
     cam = transform_points(np.asarray(pose, float), np.asarray(points, float))
     if np.any(cam[:, 2] <= 1e-6):
         return None
-    uv = (cam @ np.asarray(K, float).T)[:, :2] / cam[:, 2:3]
+    uv = project(K, cam)
     limit = 4.0 * max(shape) + 16.0  # far-off corners: clip before the integer cast
     hull = cv2.convexHull(np.round(np.clip(uv, -limit, limit)).astype(np.int32))
     keep = np.zeros(shape, np.uint8)
