@@ -7,6 +7,12 @@ and the evaluation readers:
      "up": [0,0,1]?, "views": [{"image": "000003.jpg", "K": 3x3, "pose": 3x4}]}
 
 `pose` is object -> camera in the object's units.  Images are RGB uint8 arrays.
+
+A pose's rotation may deviate from a rotation matrix by up to `POSE_TOLERANCE` (the
+largest of |R^T R - I| and |det R - 1|): annotations such as BOP LM-O's are stored to a
+few digits and reach 0.0096.  Such a rotation is replaced by the nearest rotation (SVD,
+`geometry.project_to_so3`) in the support set; the manifest keeps what was uploaded and
+`Manifest.pose_deviations` reports by how much each view deviated.
 """
 
 from __future__ import annotations
@@ -19,10 +25,12 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .geometry import ObjectFrame, estimate_up, is_rotation
+from .geometry import ObjectFrame, estimate_up, make_pose, project_to_so3
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 MIN_VIEWS = 4
+POSE_TOLERANCE = 2e-2  # largest rotation deviation accepted (and projected)
+POSE_EXACT = 1e-6  # rotations within this are used as given
 
 
 def _finite(values, name: str) -> np.ndarray:
@@ -44,13 +52,25 @@ def check_intrinsics(K) -> np.ndarray:
     return K
 
 
+def rotation_deviation(R) -> float:
+    """How far a 3x3 matrix is from a rotation: the largest of |R^T R - I| and |det R - 1|."""
+    R = np.asarray(R, dtype=float)
+    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0)))
+
+
 def check_pose(pose) -> np.ndarray:
-    """A 3x4 [R|t] with orthonormal, right-handed R and finite t."""
+    """A finite 3x4 [R|t] whose R is a rotation within `POSE_TOLERANCE`, returned with R
+    replaced by the nearest rotation when it deviates by more than `POSE_EXACT`."""
     P = _finite(pose, "pose")
     if P.shape != (3, 4):
         raise ValueError(f"pose must be 3x4 [R|t], got shape {list(P.shape)}")
-    if not is_rotation(P[:, :3], tol=1e-3):
-        raise ValueError("pose rotation is not orthonormal with determinant +1")
+    dev = rotation_deviation(P[:, :3])
+    if dev > POSE_TOLERANCE:
+        raise ValueError(f"pose rotation is not orthonormal with determinant +1: it deviates "
+                         f"by {dev:.3g} (largest of |R^T R - I| and |det R - 1|), more than "
+                         f"the {POSE_TOLERANCE:g} accepted")
+    if dev > POSE_EXACT:
+        P = make_pose(project_to_so3(P[:, :3]), P[:, 3])
     return P
 
 
@@ -123,8 +143,17 @@ class Manifest(BaseModel):
             raise ValueError("views[].image names must be unique")
         return self
 
+    def poses(self) -> list[np.ndarray]:
+        """Every view's pose as the support set uses it (rotations projected, `check_pose`)."""
+        return [check_pose(v.pose) for v in self.views]
+
+    def pose_deviations(self) -> list[float]:
+        """Per view, how far the uploaded rotation was from a rotation (`rotation_deviation`);
+        those above `POSE_EXACT` were projected."""
+        return [rotation_deviation(np.asarray(v.pose, float)[:, :3]) for v in self.views]
+
     def object_frame(self) -> ObjectFrame:
-        up = self.up if self.up is not None else estimate_up([v.pose for v in self.views])
+        up = self.up if self.up is not None else estimate_up(self.poses())
         if self.extent.points is not None:
             return ObjectFrame.from_points(self.extent.points, up)
         return ObjectFrame.from_box(self.extent.center, self.extent.size, up)
@@ -173,10 +202,8 @@ def support_set_from_manifest(manifest: Manifest, images: dict[str, np.ndarray])
     missing = [v.image for v in manifest.views if v.image not in images]
     if missing:
         raise ValueError(f"no image for views: {missing[:5]}")
-    views = [
-        SupportView(images[v.image], np.asarray(v.K, float), np.asarray(v.pose, float), v.image)
-        for v in manifest.views
-    ]
+    views = [SupportView(images[v.image], np.asarray(v.K, float), pose, v.image)
+             for v, pose in zip(manifest.views, manifest.poses(), strict=True)]
     return SupportSet(manifest.id, manifest.object_frame(), views, manifest.units)
 
 

@@ -82,6 +82,50 @@ def test_view_errors_name_the_field(key, value, needle):
     assert needle in str(exc.value)
 
 
+def _skewed(eps: float) -> list[list[float]]:
+    """A pose whose rotation is off a rotation by `eps` (|R^T R - I| = 2 eps + eps^2)."""
+    R = np.eye(3)
+    R[0, 0] += eps
+    return np.hstack([R, [[0.0], [0.0], [5.0]]]).tolist()
+
+
+def test_near_rotations_are_accepted_projected_and_reported():
+    """Within the tolerance (2e-2) a rotation is accepted: the support set uses the nearest
+    rotation, the manifest keeps the upload and reports the deviation per view; rotations
+    within 1e-6 are used as given."""
+    from service.geometry import is_rotation, project_to_so3
+    from service.support import (
+        POSE_EXACT,
+        POSE_TOLERANCE,
+        rotation_deviation,
+        support_set_from_manifest,
+    )
+
+    views = _views()
+    views[1]["pose"] = _skewed(0.0048)  # as far off as BOP LM-O's worst (0.0096)
+    m = Manifest.model_validate(_manifest(views=views))
+    dev = m.pose_deviations()
+    assert dev[1] == pytest.approx(2 * 0.0048 + 0.0048**2) and dev[1] < POSE_TOLERANCE
+    assert all(d <= POSE_EXACT for i, d in enumerate(dev) if i != 1)
+    assert m.views[1].pose == views[1]["pose"]  # the upload as sent
+    images = {v["image"]: np.zeros((480, 640, 3), np.uint8) for v in views}
+    support = support_set_from_manifest(m, images)
+    R = support.views[1].pose[:, :3]
+    assert is_rotation(R, tol=1e-12) and rotation_deviation(R) < 1e-12
+    np.testing.assert_allclose(R, project_to_so3(np.asarray(views[1]["pose"])[:, :3]))
+    np.testing.assert_array_equal(support.views[1].pose[:, 3], [0.0, 0.0, 5.0])
+    np.testing.assert_array_equal(support.views[0].pose, np.asarray(views[0]["pose"]))
+
+
+def test_rotations_beyond_the_tolerance_are_refused_with_the_deviation():
+    views = _views()
+    views[2]["pose"] = _skewed(0.011)
+    with pytest.raises(ValidationError) as exc:
+        Manifest.model_validate(_manifest(views=views))
+    assert "views.2.pose" in _error_fields(exc.value)
+    assert "deviates by 0.0221" in str(exc.value) and "0.02 accepted" in str(exc.value)
+
+
 def test_duplicate_image_names_rejected():
     views = _views()
     views[1]["image"] = views[0]["image"]
