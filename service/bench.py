@@ -3,12 +3,12 @@
     python -m service.bench --json docs/bench.json
 
 Every onnxruntime profile runs in a child process that never imports torch, so
-its peak RSS is what a serving worker needs; PyTorch eager runs the same
-pipeline (same support preparation, same NumPy orchestration) in this process,
-giving the ONNX-over-torch latency ratio.  The refiner's achieved GFLOP/s
-(convolutions and matmuls counted by torch's FLOP counter over the refiner
-phase: candidate and support crop features plus every stage) is set against a
-large float32 matrix multiply timed here in the same run.
+its peak RSS is what a serving worker needs.  From a checkout with the `train` extra,
+PyTorch eager runs the same pipeline (same support preparation, same NumPy
+orchestration) in another child (`model_export.bench_torch`), giving the ONNX-over-torch
+latency ratio, and the refiner's achieved GFLOP/s (convolutions and matmuls counted by
+torch's FLOP counter over the refiner phase: candidate and support crop features plus
+every stage) is set against a large float32 matrix multiply timed here in the same run.
 
 The "paper" profile uses the paper architecture (volumes 16³/32³/64³, 16/8/4
 bins).  No paper-profile weights are trained on this machine, so unless
@@ -20,6 +20,7 @@ not depend on weight values), never accuracy.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
@@ -30,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cascade.manifest import model_dir as default_model_dir
 from .estimators import EstimatorOptions, build_estimator
-from .estimators.cascade import model_dir as default_model_dir
 from .evaluate import peak_rss_mb
 from .support import read_image
 
@@ -115,11 +116,14 @@ def child(args) -> None:
     print("BENCH " + json.dumps(row), flush=True)
 
 
-def run_child(model: str, profile: str, args) -> dict:
-    cmd = [sys.executable, "-m", "service.bench", "--child", "--model-dir", model,
-           "--profiles", profile, "--queries", str(args.queries),
-           "--warmup", str(args.warmup), "--object", str(args.object), "--shots",
-           str(args.shots), "--root", str(args.root), "--threads", str(args.threads)]
+def _query_args(args) -> list[str]:
+    return ["--queries", str(args.queries), "--warmup", str(args.warmup), "--object",
+            str(args.object), "--shots", str(args.shots), "--root", str(args.root),
+            "--threads", str(args.threads)]
+
+
+def _bench_line(cmd: list[str]):
+    """Run a benchmark child and return the JSON of its last `BENCH ` line."""
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("BENCH ")]
     if res.returncode or not lines:
@@ -127,40 +131,22 @@ def run_child(model: str, profile: str, args) -> dict:
     return json.loads(lines[-1][6:])
 
 
+def run_child(model: str, profile: str, args) -> dict:
+    return _bench_line([sys.executable, "-m", "service.bench", "--child", "--model-dir", model,
+                        "--profiles", profile, *_query_args(args)])
+
+
 # ---------------------------------------------------------------- torch side
-def refiner_flops(checkpoint: str, k: int, support_features: bool = False) -> float:
-    """FLOPs of the refiner phase for K candidates: the candidates' crop features (and the
-    supports' too unless they come from the per-object cache, `align="nearest"`) plus every
-    stage."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
-    from model_export.nets import Cas6D
-
-    model, _ = Cas6D.load(checkpoint)
-    model.eval()
-    cfg = model.cfg.refiner
-    v = cfg.num_supports
-    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
-        maps = model.features(torch.rand(k * (1 + v if support_features else 1), 3, 128,
-                                         128) * 255)
-        for s, stage in enumerate(model.refiner.stages):
-            q = maps[s][:k]
-            sup = torch.rand(k, v, *q.shape[1:])
-            stage(q, sup, *stage.example_grids(k, v))
-    return float(fc.get_total_flops())
+def _has_torch_side() -> bool:
+    """Whether this is a checkout with the training side (`model_export` and torch)."""
+    return all(importlib.util.find_spec(m) is not None for m in ("model_export", "torch"))
 
 
 def paper_export(out: Path) -> Path:
-    """A freshly initialised paper-profile model exported for timing (not for accuracy)."""
-    import torch
-
-    from model_export.export import export
-    from model_export.nets import Cas6D
-    from model_export.nets.config import PAPER
-
-    torch.manual_seed(0)
-    export(Cas6D(PAPER), out, provenance={"data": "none: untrained, timing only"})
+    """A freshly initialised paper-profile model exported for timing (not for accuracy), by
+    `model_export.bench_torch` in a child process."""
+    subprocess.run([sys.executable, "-m", "model_export.bench_torch", "paper-export",
+                    str(out)], check=True)
     return out
 
 
@@ -212,27 +198,27 @@ def main(argv=None) -> int:
 
 
 def _torch_side(args, result: dict) -> dict | None:
-    """PyTorch eager on the shipped model at K = 3, and the refiner's achieved GFLOP/s."""
-    try:
-        import torch
+    """PyTorch eager on the shipped model at K = 3, and the refiner's achieved GFLOP/s
+    (`model_export.bench_torch`, in a child process); None without the training side or a
+    checkpoint."""
+    if not _has_torch_side():
+        return None
+    from .cascade import CascadeConfig
 
-        import model_export.estimator_torch as et
-    except ImportError:
+    cmd = [sys.executable, "-m", "model_export.bench_torch", "eager", *_query_args(args)]
+    if args.checkpoint:
+        cmd += ["--checkpoint", args.checkpoint]
+    if CascadeConfig().align == "exact":
+        cmd.append("--support-features")
+    out = _bench_line(cmd)
+    if out is None:
+        print("no torch checkpoint: skipping the eager comparison", file=sys.stderr)
         return None
-    torch.set_num_threads(args.threads)
-    ckpt = args.checkpoint or os.environ.get("CAS6D_CHECKPOINT", et.DEFAULT_CHECKPOINT)
-    if not Path(ckpt).is_file():
-        print(f"no torch checkpoint at {ckpt}: skipping the eager comparison", file=sys.stderr)
-        return None
-    support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
-    row, _ = time_estimator("cascade-torch", support, queries, 3, {"checkpoint": ckpt},
-                         args.warmup)
+    row = out["row"]
     onnx = result["profiles"].get("shipped")
     if onnx:
         result["onnx_over_torch"] = round(onnx["p50_ms"] / row["p50_ms"], 3)
-        from .cascade import CascadeConfig
-
-        flops = refiner_flops(ckpt, 3, support_features=CascadeConfig().align == "exact")
+        flops = out["refiner_flops"]
         sec = onnx["stages"]["refiner"]["p50_ms"] / 1000
         result["refiner_gflop"] = round(flops / 1e9, 2)
         result["refiner_gflops_per_s"] = round(flops / sec / 1e9, 1)

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
+MODEL_DIR = Path(__file__).resolve().parents[1] / "models"  # the shipped export
 FORMAT = "cas6d-onnx"
 FORMAT_VERSION = 1
 STAGES = ("features", "detector", "selector")
@@ -20,6 +22,11 @@ STAGES = ("features", "detector", "selector")
 
 class ManifestError(ValueError):
     pass
+
+
+def model_dir() -> Path:
+    """The model directory the service runs: $CAS6D_MODEL_DIR, or the shipped one."""
+    return Path(os.environ.get("CAS6D_MODEL_DIR", MODEL_DIR))
 
 
 @dataclass(frozen=True)
