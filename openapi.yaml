@@ -575,6 +575,20 @@ components:
             type: string
           type: array
           title: Image Names
+        pose_projected_views:
+          items:
+            type: integer
+          type: array
+          title: Pose Projected Views
+          description: views whose uploaded rotation deviated from a rotation by more than 1e-06 (at most
+            0.02 is accepted) and was replaced by the nearest one
+          default: []
+        max_pose_deviation:
+          type: number
+          title: Max Pose Deviation
+          description: 'the largest deviation of an uploaded rotation: max of |R^T R - I| and |det R -
+            1|'
+          default: 0.0
         loaded:
           type: boolean
           title: Loaded

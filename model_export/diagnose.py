@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict, replace
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -39,9 +39,9 @@ import torch
 from service.cascade import CascadeConfig, prepare_support
 from service.cascade.config import refiner_matching
 from service.cascade.pipeline import (
+    Candidate,
     CascadePipeline,
     Detection,
-    log2_depth_change,
     resize_for_detection,
     stack_grids,
     stage_inputs,
@@ -267,7 +267,7 @@ def selector_report(model: Cas6D, root: str, objects, shots: int, limit: int,
     rows = []
     trunk = isinstance(model, Cas6D)
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip):
-        pipe = CascadePipeline(pipe.runners, replace(pipe.cfg, trunk_weight=0.0))  # alone
+        pipe = CascadePipeline(pipe.runners, pipe.cfg.model_copy(update={"trunk_weight": 0.0}))
         frame = task.support.frame
         hits = {k: [] for k in ("top1", "top3", "err", "cos_top1", "cos_err", "trunk_top1",
                                 "trunk_err", "fused_top1", "fused_top3", "fused_err")}
@@ -331,8 +331,6 @@ def _translation_moves(pipe: CascadePipeline, prep, image: np.ndarray, K: np.nda
     """Chain the `TRANSLATION_STARTS` built from the true pose `truth` (normalised frame)
     through every stage and append, per start, each stage's (log2 depth change, sideways
     change in radii) from the start to `moves[start]`."""
-    from service.cascade.pipeline import Candidate
-
     starts = []
     for _, ds, dx in TRANSLATION_STARTS:
         p = truth.copy()
@@ -376,8 +374,7 @@ def translation_response(model, root: str, objects, shots: int, limit: int,
     and for a moved start the share moved back with the right sign and the median
     correction over the move (1 = undone).  From the true pose any change is drift.
     `model` is a `Cas6D` or a set of runners (e.g. the shipped onnxruntime sessions); `cfg`
-    the pipeline's settings (e.g. `grey_surroundings`: each start greys the query by its
-    own box, as the pipeline does)."""
+    the pipeline's settings."""
     rows = []
     for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip, cfg):
         frame = task.support.frame
@@ -513,45 +510,19 @@ PHOTO_EDITS = {"none": lambda img, rng: img, "blur 1 px": _edit_blur, "sharpen":
                "noise 8": _edit_noise, "jpeg 30": _edit_jpeg, "contrast 1.4": _edit_contrast}
 
 
+def log2_depth_change(pose: np.ndarray, start: np.ndarray) -> float:
+    """How far `pose` moved from `start` along the ray, log2 of the distance ratio."""
+    return float(np.log2(np.linalg.norm(pose[:, 3]) / np.linalg.norm(start[:, 3])))
+
+
 def _true_pose_drift(pipe: CascadePipeline, prep, image: np.ndarray, K: np.ndarray,
-                     truth: np.ndarray, exclude=()) -> list[float]:
+                     truth: np.ndarray) -> list[float]:
     """The true pose (normalised frame) chained through every stage: each stage's log2
-    depth change from it (`exclude`: support views the refiner may not read)."""
-    return pipe.true_pose_drift(prep, image, K, truth, len(pipe.runners.refiner_sizes),
-                                exclude)
-
-
-# the refiner settings of the support-drift table: all outputs of every stage, and stage 1
-# turning the pose only (the `init=template` hybrid's)
-SUPPORT_DRIFT_SETTINGS = {"all stages": CascadeConfig(),
-                          "rotation_only_stages=[1]": CascadeConfig(rotation_only_stages=(1,))}
-
-
-def support_drift(model, root: str, objects, shots: int, limit: int, skip: int = 0,
-                  settings=tuple(SUPPORT_DRIFT_SETTINGS)) -> list[dict]:
-    """The refiner's depth drift from the true pose on the support photos themselves (each
-    refined as a query with itself left out of the refiner's references) against the drift
-    on the LM-O queries: whether a query-free reading of the support set shows the push the
-    queries get (`CascadeConfig.depth_calibration_views` divides it out).  Per object,
-    setting and side, the median log2 depth change after each stage."""
-    rows = []
-    for name in settings:
-        cfg = SUPPORT_DRIFT_SETTINGS[name]
-        for obj, task, prep, pipe in _lmo_objects(model, root, objects, shots, limit, skip,
-                                                  cfg):
-            frame = task.support.frame
-            sides = {
-                "supports (each left out)": [
-                    _true_pose_drift(pipe, prep, v.image, v.K, frame.normalise_pose(v.pose),
-                                     [i]) for i, v in enumerate(task.support.views)],
-                "queries": [_true_pose_drift(pipe, prep, q.read_image(), q.K,
-                                             frame.normalise_pose(q.pose))
-                            for q in task.queries]}
-            for side, drift in sides.items():
-                d = np.asarray(drift)
-                rows.append({"object": obj, "setting": name, "side": side, "n": len(d),
-                             "median_depth_change_log2": np.median(d, 0).tolist()})
-    return rows
+    depth change from it; from the truth any change is the refiner's drift."""
+    truth = np.asarray(truth, float)
+    c = Candidate(-1, 0.0, float("nan"), truth, [truth])
+    pipe.refine(prep, image, np.asarray(K, float), [c], len(pipe.runners.refiner_sizes))
+    return [log2_depth_change(p, truth) for p in c.stage_poses[1:]]
 
 
 # visible-fraction bands (BOP visib_fract) of the drift table, [lo, hi)
@@ -671,17 +642,9 @@ def main(argv=None) -> None:
     ap.add_argument("--rendered-sides", default=",".join(RENDERED_SIDES),
                     help=f"comma-separated sides of the rendered-object table, of: "
                          f"{', '.join(RENDERED_SIDES)}")
-    ap.add_argument("--grey-surroundings", action="store_true",
-                    help="the LM-O translation table with the refiner's crops greyed outside "
-                         "the projected extent box (`CascadeConfig.grey_surroundings`; the "
-                         "query by each start's own box)")
     ap.add_argument("--drift-by-visibility", action="store_true",
                     help="also the depth drift from the true LM-O pose per visible-fraction "
                          "band (visib_fract), and its rank correlation with the visible share")
-    ap.add_argument("--support-drift", action="store_true",
-                    help="also the depth drift from the true pose on the support photos (each "
-                         "left out of its own references) against the queries', with every "
-                         "stage applied and with stage 1 turning the pose only")
     ap.add_argument("--synthetic-translation", type=int, default=0, metavar="GROUPS",
                     help="also the translation table on this many held-out synthetic objects "
                          "(--per-group queries each), once per --synth-translation setting")
@@ -762,8 +725,7 @@ def main(argv=None) -> None:
                    f"{r['median_centre_err_d']:.3f}", f"{r['median_abs_log2_size_err']:.3f}"]
                   for r in frame])
     trans = [] if args.skip_translation else translation_response(
-        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip,
-        CascadeConfig(grey_surroundings=args.grey_surroundings))
+        lmo_model, args.lmo, objects, args.shots, args.limit, args.skip)
     if args.synthetic_translation:
         for spec in args.synth_translation or [""]:
             synth = parse_synth(spec)
@@ -805,20 +767,13 @@ def main(argv=None) -> None:
                    _signed(r["median_depth_change_log2_last"]),
                    "-" if r["rank_corr_stage1"] is None else f"{r['rank_corr_stage1']:+.2f}"]
                   for r in vis])
-    sup = support_drift(lmo_model, args.lmo, objects, args.shots, args.limit,
-                        args.skip) if args.support_drift else []
-    _print_table(["object", "refiner", "refined photos", "n",
-                  "median depth change from the true pose (log2), stage 1 / 2 / 3"],
-                 [[r["object"], r["setting"], r["side"], r["n"],
-                   " / ".join(f"{x:+.3f}" for x in r["median_depth_change_log2"])]
-                  for r in sup])
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint": args.checkpoint, "refiner": ref, "chained": chained,
                        "rotation_response": resp,
                        "detector": det, "selector": sel, "framing": frame,
                        "translation": trans, "photo_edits": edits,
-                       "drift_by_visibility": vis, "support_drift": sup}, f, indent=1)
+                       "drift_by_visibility": vis}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -13,8 +13,10 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
+from pydantic import Field
+
 from service.estimators.base import register
-from service.estimators.cascade import CascadeEstimator
+from service.estimators.cascade import CascadeEstimator, CascadeOptions
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners
@@ -28,10 +30,17 @@ def torch_runners(path: str) -> TorchRunners:
     return TorchRunners(model)
 
 
+class TorchCascadeOptions(CascadeOptions):
+    checkpoint: str | None = Field(
+        None, description="checkpoint to load; default $CAS6D_CHECKPOINT or the shipped one")
+
+
 @register("cascade-torch")
 class TorchCascadeEstimator(CascadeEstimator):
+    Options = TorchCascadeOptions
+
     def make_runners(self):
-        return torch_runners(self.options.extra.get("checkpoint")
+        return torch_runners(self.params.checkpoint
                              or os.environ.get("CAS6D_CHECKPOINT", DEFAULT_CHECKPOINT))
 
     def rotations_deg(self):

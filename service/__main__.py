@@ -1,7 +1,8 @@
-"""Command line: ``python -m service serve|openapi|version``.
+"""Command line: ``python -m service serve|openapi|config-doc|version``.
 
     python -m service serve --host 0.0.0.0 --port 8000 --store /data
     python -m service openapi > openapi.yaml      # regenerate the published contract
+    python -m service config-doc -o docs/configuration.md   # settings and estimator options
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ _SERVE_FLAGS = [
     ("--workers", "workers", int, "uvicorn worker processes"),
     ("--threads", "threads", int, "CPU worker threads per process"),
     ("--queue-size", "queue_size", int, "CPU jobs that may wait; more -> 503"),
-    ("--estimator", "estimator", str, "estimator name (default sift-pnp)"),
+    ("--estimator", "estimator", str, "estimator name (default nearest-view)"),
     ("--estimator-modules", "estimator_modules", str,
      "comma-separated modules to import first (they register estimators)"),
     ("--cache-size", "estimator_cache_size", int, "prepared estimators kept in memory"),
@@ -44,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     oa = sub.add_parser("openapi", help="print the OpenAPI document (YAML; --json for JSON)")
     oa.add_argument("--json", action="store_true", help="JSON instead of YAML")
     oa.add_argument("-o", "--output", help="write to this file instead of stdout")
+    cd = sub.add_parser("config-doc", help="print the configuration reference (Markdown)")
+    cd.add_argument("-o", "--output", help="write to this file instead of stdout")
     sub.add_parser("version", help="print the service version")
     return p
 
@@ -69,12 +72,24 @@ def _serve(args: argparse.Namespace) -> int:
             os.environ[f"CAS6D_{field.upper()}"] = str(v)
     from pydantic import ValidationError
 
+    from .estimators.base import OptionsError
     from .settings import Settings
 
     try:
         s = Settings()
     except ValidationError as exc:
         print(f"invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    try:  # the workers would each refuse them; stop here with the reason instead
+        s.estimator_params()
+    except KeyError as exc:
+        print(f"invalid CAS6D_ESTIMATOR: {exc.args[0]}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(f"invalid CAS6D_ESTIMATOR_MODULES: {exc}", file=sys.stderr)
+        return 2
+    except OptionsError as exc:
+        print(f"invalid CAS6D_ESTIMATOR_OPTIONS: {exc}", file=sys.stderr)
         return 2
     import uvicorn
 
@@ -84,19 +99,28 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _emit(text: str, output: str | None) -> int:
+    """Write a generated document to `output`, or to stdout."""
+    if output:
+        with open(output, "w", encoding="utf-8") as f:
+            f.write(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd == "serve":
         return _serve(args)
     if args.cmd == "openapi":
         doc = openapi_document()
-        text = json.dumps(doc, indent=2) + "\n" if args.json else dump_yaml(doc)
-        if args.output:
-            with open(args.output, "w", encoding="utf-8") as f:
-                f.write(text)
-        else:
-            sys.stdout.write(text)
-        return 0
+        return _emit(json.dumps(doc, indent=2) + "\n" if args.json else dump_yaml(doc),
+                     args.output)
+    if args.cmd == "config-doc":
+        from .config_doc import configuration_markdown
+
+        return _emit(configuration_markdown(), args.output)
     if args.cmd == "version":
         from . import __version__
 

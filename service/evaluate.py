@@ -34,6 +34,7 @@ import numpy as np
 
 from . import metrics
 from .estimators import Estimator, EstimatorOptions, PoseEstimate, build_estimator
+from .estimators.base import OptionsError, validate_options
 from .geometry import ObjectFrame, camera_centers, sphere_box
 from .support import SupportSet, read_image
 
@@ -460,7 +461,8 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--top-k", type=int, default=3)
         sp.add_argument("--stages", type=int, default=None, help="cascade stages to run")
         sp.add_argument("--option", type=_option, action="append", default=[],
-                        metavar="KEY=VALUE", help="EstimatorOptions.extra entry (JSON value)")
+                        metavar="KEY=VALUE",
+                        help="an estimator option (JSON value; docs/configuration.md)")
         sp.add_argument("--estimator-module", action="append", default=[], metavar="MODULE",
                         help="import MODULE first (registers extra estimators)")
         sp.add_argument("--json", type=Path, default=None, help="write summary rows here")
@@ -483,11 +485,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     for mod in args.estimator_module:
         importlib.import_module(mod)
     options = EstimatorOptions(top_k=args.top_k, stages=args.stages, extra=dict(args.option))
     names = [n.strip() for n in args.estimator.split(",") if n.strip()]
+    for name in names:  # refuse unknown names and options before any work
+        try:
+            validate_options(name, options.extra)
+        except KeyError as exc:
+            parser.error(str(exc.args[0]))
+        except OptionsError as exc:
+            parser.error(str(exc))
     progress = not args.quiet
     rows: list[dict] = []
     per_query = open(args.per_query, "w") if args.per_query else None  # noqa: SIM115

@@ -1,12 +1,12 @@
-"""The results report: evaluation runs -> docs/results.md, figures, and the README's results.
+"""The results report: evaluation runs -> docs/results.md, figures, and the front page's table.
 
     python -m service.report                # runs every evaluation (about 20-30 min on 2 cores)
     python -m service.report --reuse        # rebuilds tables and figures from docs/eval/report
 
 Each evaluation runs as its own `python -m service.evaluate` process, so the peak
 memory it reports is that configuration's alone.  Nothing here is typed by
-hand: every number in `docs/results.md` and in the README block between the
-`results:begin` / `results:end` markers is read from the JSON these runs write.
+hand: every number in `docs/results.md` and in the block between the `results:begin` /
+`results:end` markers of `--readme` is read from the JSON these runs write.
 Figures need matplotlib (in the `train` extra).
 """
 

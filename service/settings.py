@@ -9,11 +9,16 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Container
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+if TYPE_CHECKING:
+    from .estimators.base import EstimatorParams
 
 MiB = 1024 * 1024
 
@@ -22,15 +27,15 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CAS6D_", extra="ignore")
 
     # --- server ---------------------------------------------------------------------------
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port")
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
     threads: int = Field(2, ge=1, le=256, description="threads for CPU-bound work per process")
     queue_size: int = Field(
         8, ge=0, le=10_000,
         description="CPU jobs that may wait for a thread; beyond threads + queue_size -> 503")
     retry_after_s: int = Field(2, ge=1, le=3600, description="Retry-After sent with 503")
-    log_level: str = "info"
+    log_level: str = Field("info", description="uvicorn log level")
 
     # --- store ----------------------------------------------------------------------------
     store: Path = Field(Path("cas6d-store"), description="store directory (filesystem backend)")
@@ -42,16 +47,18 @@ class Settings(BaseSettings):
         "", description="comma-separated extra modules to import (they register estimators)")
     estimator_cache_size: int = Field(16, ge=1, le=10_000,
                                       description="prepared estimators kept in memory (LRU)")
-    default_top_k: int = Field(3, ge=1, le=64)
+    default_top_k: int = Field(3, ge=1, le=64,
+                               description="candidates per query when the query does not say")
     estimator_options: str = Field(
-        "{}", description="JSON object of estimator options, e.g. for the cascade "
+        "{}", description="JSON object of the estimator's options (checked at start: "
+                          "docs/configuration.md), e.g. for the cascade "
                           '{"align": "nearest", "detect_max_sides": [320], "stages": 3}')
 
     # --- limits ---------------------------------------------------------------------------
     max_body_bytes: int = Field(256 * MiB, ge=1024, description="request body limit (413)")
     max_image_pixels: int = Field(4096 * 4096, ge=64 * 64, description="per-image pixel limit")
-    min_views: int = Field(4, ge=4, le=10_000)
-    max_views: int = Field(128, ge=4, le=10_000)
+    min_views: int = Field(4, ge=4, le=10_000, description="fewest support views per object")
+    max_views: int = Field(128, ge=4, le=10_000, description="most support views per object")
     principal_point_tolerance: float = Field(
         0.25, gt=0, le=0.5,
         description="|cx - W/2| <= tol*W and |cy - H/2| <= tol*H (and inside the image)")
@@ -70,13 +77,28 @@ class Settings(BaseSettings):
             raise ValueError("estimator_options must be a JSON object")
         return v
 
-    def estimator_extra(self) -> dict:
-        """Estimator options: onnxruntime threads per worker (the cores shared between the
-        workers; no spinning, see service.cascade.onnx_runners) unless the JSON says otherwise."""
+    def estimator_extra(self, known: Container[str]) -> dict:
+        """The estimator's options from the JSON, after onnxruntime's threads per worker (the
+        cores shared between the workers) and no spinning (`service.cascade.onnx_runners`)
+        for an estimator that has those options (`known`: its option names)."""
         cores = os.cpu_count() or 1
-        extra = {"threads": max(1, cores // self.workers), "spinning": False}
+        runtime = {"threads": max(1, cores // self.workers), "spinning": False}
+        extra = {k: v for k, v in runtime.items() if k in known}
         extra.update(json.loads(self.estimator_options))
         return extra
+
+    def estimator_params(self) -> EstimatorParams:
+        """The configured estimator's options checked against its `Options` model (modules
+        in `estimator_modules` imported first); raises KeyError for an unknown estimator and
+        `OptionsError` (one line naming the key) for refused options."""
+        import importlib
+
+        from .estimators.base import estimator_class, parse_options
+
+        for mod in self.extra_modules():
+            importlib.import_module(mod)
+        cls = estimator_class(self.estimator)
+        return parse_options(cls, self.estimator_extra(cls.Options.model_fields))
 
     def extra_modules(self) -> list[str]:
         return [m.strip() for m in self.estimator_modules.split(",") if m.strip()]

@@ -14,9 +14,11 @@ import hashlib
 import json
 
 import numpy as np
+from pydantic import Field
 
 from service.estimators import Estimator, PoseEstimate, register
 from service.estimators import base as _base
+from service.estimators.base import EstimatorParams
 from service.geometry import axis_angle_to_matrix, make_pose
 
 NAME = "oracle-test"
@@ -38,19 +40,29 @@ def _rotated(pose: np.ndarray, deg: float) -> np.ndarray:
     return make_pose(pose[:, :3] @ R, pose[:, 3])  # rotate in the object frame about its origin
 
 
+class OracleOptions(EstimatorParams):
+    gt_map: dict[str, list[list[float]]] = {}
+    gt_file: str | None = None
+    noise_deg: float = 0.0
+    fail_every: int = Field(0, ge=0)
+    stage_noise_deg: list[float] = []
+
+
 @register(NAME)
 class OracleEstimator(Estimator):
+    Options = OracleOptions
+
     def __init__(self, support, options=None) -> None:
         super().__init__(support, options)
-        extra = self.options.extra
-        gt = dict(extra.get("gt_map", {}))
-        if extra.get("gt_file"):
-            with open(extra["gt_file"]) as f:
+        p = self.params
+        gt = dict(p.gt_map)
+        if p.gt_file:
+            with open(p.gt_file) as f:
                 gt.update(json.load(f))
         self.gt = {k: np.asarray(v, float) for k, v in gt.items()}
-        self.noise = float(extra.get("noise_deg", 0.0))
-        self.fail_every = int(extra.get("fail_every", 0))
-        self.stage_noise = [float(d) for d in extra.get("stage_noise_deg", [])]
+        self.noise = p.noise_deg
+        self.fail_every = p.fail_every
+        self.stage_noise = list(p.stage_noise_deg)
         self.calls = 0
 
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:

@@ -125,7 +125,6 @@ def test_verify_takes_the_peak_the_selector_recognises(scene):
     assert det is obj and sel.logits.shape == sel.residual.shape == (6, 5)
     # no trunk map: the selector alone
     np.testing.assert_array_equal(sel.view_score, sel.logits.max(1))
-    assert sel.trunk_cosine is None
     det, _ = CascadePipeline(runners).verify(prep, image, K, [blob])
     assert det is blob
 

@@ -289,26 +289,6 @@ def test_rotated_crop_consistent(cam, angle):
     np.testing.assert_allclose(p1, p0 @ np.array([[c, -s], [s, c]]).T, atol=1e-6 * 128)
 
 
-@settings(max_examples=100, deadline=None)
-@given(posed_objects(), angles)
-def test_aligned_crop_turns_to_the_support_crop(cam, angle):
-    """A support crop seen from the query's viewing direction, turned in-plane by `angle`:
-    the aligned query crop has exactly its rotation, and keeps the object centre at the crop
-    centre and the object sphere's size."""
-    K, _, pose = cam
-    base = g.object_crop(K, pose)
-    R_support = g.rot_z(angle) @ base.pose_to_crop(pose)[:, :3]
-    warp = g.aligned_crop(K, pose, R_support)
-    crop_pose = warp.pose_to_crop(pose)
-    np.testing.assert_allclose(crop_pose[:, :3], R_support, atol=1e-9)
-    np.testing.assert_allclose(g.project_points(warp.K, crop_pose, np.zeros((1, 3)))[0],
-                               [64.0, 64.0], atol=1e-6)
-    np.testing.assert_allclose(warp.K, base.K, atol=1e-9)
-    # against the query's own crop rotation it is that crop
-    same = g.aligned_crop(K, pose, base.pose_to_crop(pose)[:, :3])
-    np.testing.assert_allclose(same.H, base.H, atol=1e-9 * np.abs(base.H).max())
-
-
 def test_warp_image_moves_pixels_like_points():
     K = np.array([[400.0, 0, 200], [0, 400, 150], [0, 0, 1]])
     pose = g.make_pose(g.rot_y(0.3) @ g.rot_x(-0.2), [1.5, -1.0, 8.0])  # off-axis object

@@ -92,18 +92,6 @@ def test_pipeline_puts_the_agreed_pose_first(monkeypatch):
         assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
 
 
-def test_consensus_weights_can_be_the_fused_view_scores(monkeypatch):
-    """consensus_weights="view_score": the agreement weights the candidates by their views'
-    ranking scores instead of the raw logits; a view score far above the others keeps the
-    lone 90° candidate first, as a confident selector would."""
-    for weights, first in (("logits", 4.0), ("view_score", 90.0)):
-        pipe = _front_end_only(monkeypatch, CascadeConfig(consensus_weights=weights),
-                               _SelectorOnly([rz(90), rz(0), rz(4), rz(8)], [0.4, 0.2, 0.1, 0.0],
-                                             [6.0, 0.0, 0.0, 0.0]))
-        best = pipe.run(None, None, None, stages=0)["candidates"][0].pose
-        assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(first)
-
-
 def test_pipeline_keeps_the_order_of_external_priors():
     poses = np.stack([np.hstack([r, [[0.0], [0.0], [5.0]]])
                       for r in (rz(90), rz(0), rz(4), rz(8))])
@@ -112,8 +100,8 @@ def test_pipeline_keeps_the_order_of_external_priors():
     assert math.degrees(rotation_angle(best[:, :3], rz(0))) == pytest.approx(90.0)
 
 
-@pytest.mark.parametrize("kw", [{"rank": "vote"}, {"consensus_deg": 0.0},
-                                {"consensus_weights": "votes"},
+@pytest.mark.parametrize("kw", [{"rank": "vote"}, {"rank": "confidence"},
+                                {"rank": "appearance"}, {"consensus_deg": 0.0},
                                 {"consensus_deg": float("nan")}])
 def test_bad_rank_options_are_refused(kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
@@ -123,40 +111,16 @@ def test_bad_rank_options_are_refused(kw):
 @needs_lmo
 def test_cascade_estimator_takes_the_rank_options():
     from service.datasets import bop
-    from service.estimators import EstimatorOptions, build_estimator
+    from service.estimators import EstimatorOptions, OptionsError, build_estimator
 
     support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
     est = build_estimator("cascade", support, EstimatorOptions(
-        extra={"rank": "consensus", "consensus_deg": 20, "consensus_weights": "view_score",
-               "trunk_weight": 1.5, "evidence_trunk_weight": 12}))
-    assert est.pipeline.cfg.rank == "consensus" and est.pipeline.cfg.consensus_deg == 20.0
-    assert est.pipeline.cfg.consensus_weights == "view_score"
+        extra={"rank": "initial", "consensus_deg": 20, "trunk_weight": 1.5}))
+    assert est.pipeline.cfg.rank == "initial" and est.pipeline.cfg.consensus_deg == 20.0
     assert est.pipeline.cfg.trunk_weight == 1.5
-    assert est.pipeline.cfg.evidence_trunk_weight == 12.0
-
-
-@needs_lmo
-def test_appearance_ranks_the_pose_that_frames_the_support_view_first():
-    """rank="appearance" on the shipped model: a support photo posted as the query, with its
-    own pose among K candidates turned or moved off it.  Cut at the true pose and turned to
-    that view, the query crop is the support crop itself (cosine 1), and it ranks first."""
-    from service.datasets import bop
-    from service.estimators import EstimatorOptions, build_estimator
-    from service.geometry import make_pose
-
-    support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
-    est = build_estimator("cascade", support, EstimatorOptions(extra={"rank": "appearance"}))
-    pipe, prep = est.pipeline, est.prepared
-    j = 3
-    view, true = support.views[j], support.normalised_poses()[j]
-    off = [make_pose(rz(35.0) @ true[:, :3], true[:, 3]),  # turned about the optical axis
-           make_pose(true[:, :3], true[:, 3] + [0.4, 0.0, 0.0]),  # beside the object
-           make_pose(true[:, :3] @ rz(90.0), true[:, 3])]  # the object turned about its z
-    cands = [Candidate(-1, 0.0, 0.0, p, [p]) for p in [*off[:2], true, off[2]]]
-    out = pipe.run(prep, view.image, view.K, stages=0, prior_pose=np.stack(
-        [c.pose for c in cands]))
-    ranked = out["candidates"]
-    assert np.allclose(ranked[0].pose, true)
-    assert ranked[0].appearance == pytest.approx(1.0, abs=0.02)
-    assert max(c.appearance for c in ranked[1:]) < 0.6
-    assert "ranker" in out["timing_ms"]
+    # options measured and not adopted are gone: refused by name, before any work
+    for gone in ("consensus_weights", "evidence_trunk_weight", "appearance_views",
+                 "grey_surroundings", "grey_box_scale", "depth_calibration_views",
+                 "fixed_depth_stages"):
+        with pytest.raises(OptionsError, match=f"option '{gone}': unknown option"):
+            build_estimator("cascade", support, EstimatorOptions(extra={gone: 1}))

@@ -132,20 +132,19 @@ def test_unit_cosine_is_feature_cosine_of_scaled_maps():
                                   feature_cosine(q, sup))
 
 
-@pytest.mark.parametrize("name", ["trunk_weight", "evidence_trunk_weight"])
 @pytest.mark.parametrize("bad", [-0.5, float("nan")])
-def test_bad_trunk_weight_is_refused(name, bad):
+def test_bad_trunk_weight_is_refused(bad):
     from service.cascade import CascadeConfig
 
-    with pytest.raises(ValueError, match=f"option {name} must"):
-        CascadeConfig(**{name: bad})
+    with pytest.raises(ValueError, match="trunk_weight"):
+        CascadeConfig(trunk_weight=bad)
 
 
 def test_crop_evidence_by_hand():
-    """`crop_evidence`: the log-sum-exp of the logits, plus the weight x the best trunk
-    cosine when that was computed; the cosine against a subset of the views (the box
-    search) is computed only when the evidence reads it."""
+    """`crop_evidence`: the log-sum-exp of the selector's logits; against a subset of the
+    views (the box search) the trunk's cosine is not computed, whatever its weight."""
     from service.cascade import CascadeConfig, CascadePipeline
+    from service.cascade.pipeline import crop_evidence
 
     rng = np.random.default_rng(3)
     logits = np.array([[0.5, 1.0], [0.2, 0.1], [3.0, 2.0]])
@@ -154,19 +153,10 @@ def test_crop_evidence_by_hand():
             "t16": t16[1, 0][None].astype(np.float32)}
     prep, runners, views = _prep(3, t16), _FixedSelector(logits), np.array([0, 1])
     lse = float(np.log(np.exp(logits[:2]).sum()))
-    off = CascadePipeline(runners, CascadeConfig())
-    sub = off.selector_logits(prep, crop, views)
-    assert sub.trunk_cosine is None
-    assert off.crop_evidence(sub) == pytest.approx(lse, abs=1e-6)
-    on = CascadePipeline(runners, CascadeConfig(evidence_trunk_weight=4.0))
-    sub = on.selector_logits(prep, crop, views)
-    np.testing.assert_allclose(sub.trunk_cosine, feature_cosine(crop["t16"][0], t16[:2]),
-                               atol=1e-5)
-    assert float(sub.trunk_cosine.max()) == pytest.approx(1.0, abs=1e-3)  # view 1, rotation 0
-    assert on.crop_evidence(sub) == pytest.approx(lse + 4.0 * sub.trunk_cosine.max(), abs=1e-5)
-    # no t16 exported: the logits alone, whatever the weight
-    assert on.crop_evidence(on.selector_logits(prep, {"f8": crop["f8"]}, views)) == \
-        pytest.approx(lse, abs=1e-6)
+    pipe = CascadePipeline(runners, CascadeConfig(trunk_weight=20.0))
+    sub = pipe.selector_logits(prep, crop, views)
+    assert crop_evidence(sub) == pytest.approx(lse, abs=1e-6)
+    np.testing.assert_allclose(sub.view_score, logits[:2].max(1), rtol=1e-6)
 
 
 class _BrightSpotFeatures(_FixedSelector):
@@ -185,11 +175,10 @@ class _BrightSpotFeatures(_FixedSelector):
                 np.zeros((n, 1, 64, 64), np.float32), t16.astype(np.float32))
 
 
-def test_box_search_follows_the_trunk_evidence():
-    """With the selector's logits the same for every crop, the search's evidence differs by
-    the trunk cosine alone: with a weight it moves the box towards the bright spot, where
-    the crop's trunk map is a support view's; without, nothing tells the crops apart and
-    the box is one of the first round's ties (the first)."""
+def test_box_search_reads_the_selector_not_the_trunk():
+    """With the selector's logits the same for every crop, the crops' trunk maps (here the
+    more like a support view's the nearer the bright spot) do not move the box: nothing the
+    search reads tells the crops apart, and the box is the first round's first tie."""
     from service.cascade import CascadeConfig, CascadePipeline
     from service.cascade.pipeline import Detection
 
@@ -201,14 +190,8 @@ def test_box_search_follows_the_trunk_evidence():
     image[200:280, 380:460] = 255  # the bright spot, centred at (419.5, 239.5)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     det = Detection(np.array([390.0, 240.0]), 0.8, 0.9)
-    prep = _prep(3, t16)
-    spot = np.array([419.5, 239.5])
-    cfg = CascadeConfig(box_search=((0.08, 0.15),), box_search_views=2)
-    moved = CascadePipeline(runners, CascadeConfig(
-        box_search=cfg.box_search, box_search_views=2, evidence_trunk_weight=5.0)).search_box(
-        prep, image, K, det, np.array([3.0, 2.0, 1.0]))
-    assert np.linalg.norm(moved.center - spot) < np.linalg.norm(det.center - spot)
-    assert moved.center[0] > det.center[0] and moved.score == det.score
-    tied = CascadePipeline(runners, cfg).search_box(prep, image, K, det, np.array([3.0, 2.0, 1.0]))
+    cfg = CascadeConfig(box_search=((0.08, 0.15),), box_search_views=2, trunk_weight=5.0)
+    tied = CascadePipeline(runners, cfg).search_box(_prep(3, t16), image, K, det,
+                                                    np.array([3.0, 2.0, 1.0]))
     diam = det.scale * 0.95 * 128
     np.testing.assert_allclose(tied.center, det.center - 0.08 * diam, atol=1e-9)

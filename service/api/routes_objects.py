@@ -8,7 +8,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from ..store import ObjectExists, ObjectRecord
-from ..support import ID_PATTERN, Manifest
+from ..support import ID_PATTERN, POSE_EXACT, Manifest
 from .deps import require_api_key, svc_of
 from .inputs import (
     check_part_names,
@@ -42,7 +42,10 @@ def object_info(svc: Service, rec: ObjectRecord) -> ObjectInfo:
                           from_points=bool(ext.get("from_points", False))),
         up=m.get("up", [0.0, 0.0, 1.0]), created_at=rec.created_at, updated_at=rec.updated_at,
         version=rec.version, size_bytes=rec.size_bytes, estimator=m.get("estimator", ""),
-        image_names=list(m.get("image_names", [])), loaded=svc.cache.contains_id(rec.id))
+        image_names=list(m.get("image_names", [])),
+        pose_projected_views=list(m.get("pose_projected_views", [])),
+        max_pose_deviation=float(m.get("max_pose_deviation", 0.0)),
+        loaded=svc.cache.contains_id(rec.id))
 
 
 async def _parse_upload(request: Request, svc: Service) -> tuple[Manifest, dict[str, bytes]]:
@@ -113,6 +116,7 @@ def _store_object(svc: Service, manifest: Manifest, images: dict[str, bytes], re
     support, sizes = svc.decode_support(manifest, images)
     prepared = svc.prepare(support, "upload")
     frame = support.frame
+    deviations = manifest.pose_deviations()
     ext = manifest.extent
     if ext.points is not None:
         pts = np.asarray(ext.points, float)
@@ -122,12 +126,14 @@ def _store_object(svc: Service, manifest: Manifest, images: dict[str, bytes], re
         extent = {"center": list(ext.center), "size": list(ext.size), "from_points": False}
     meta = {"extent": extent, "diameter": frame.diameter, "up": frame.up.tolist(),
             "estimator": svc.estimator_name, "image_names": [v.image for v in manifest.views],
-            "image_sizes": [list(s) for s in sizes]}
+            "image_sizes": [list(s) for s in sizes],
+            "pose_projected_views": [i for i, d in enumerate(deviations) if d > POSE_EXACT],
+            "max_pose_deviation": max(deviations)}
     doc = manifest.model_dump(mode="json", exclude_none=True)
     record, created = svc.store.put(doc, {v.image: images[v.image] for v in manifest.views},
                                     svc.support_data(support, sizes), replace=replace, meta=meta)
     svc.cache.put((record.id, record.version), prepared)
-    svc.save_prepared(record.id, record.version, prepared)
+    svc.keep_prepared(record, prepared)
     return record, created
 
 
@@ -205,8 +211,7 @@ def delete_object(request: Request, object_id: str = ObjectId) -> Response:
     svc = svc_of(request)
     if not svc.store.delete(object_id):
         raise not_found(object_id)
-    svc.cache.evict(object_id)
-    svc.drop_prepared(object_id)
+    svc.cache.evict(object_id)  # the store dropped its kept preparation too
     return Response(status_code=204)
 
 

@@ -102,13 +102,12 @@ def _estimate_job(svc: Service, record, data: bytes, camera: Camera, opts: PoseO
     timing["prepare"] = (time.perf_counter() - t) * 1000.0
 
     base = prepared.estimator
-    extra = dict(base.options.extra)
-    if opts.prior_pose is not None:
-        extra["prior_pose"] = np.asarray(opts.prior_pose, float)
     q = copy.copy(base)  # shares the prepared per-object data, own per-query options
-    q.options = EstimatorOptions(top_k=opts.top_k or base.options.top_k,
-                                 stages=opts.stages if opts.stages is not None
-                                 else base.options.stages, extra=extra)
+    q.options = EstimatorOptions(
+        top_k=opts.top_k or base.options.top_k,
+        stages=opts.stages if opts.stages is not None else base.options.stages,
+        extra=base.params,
+        prior_pose=None if opts.prior_pose is None else np.asarray(opts.prior_pose, float))
     K = np.asarray(camera.K, float)
     t = time.perf_counter()
     if getattr(base, "thread_safe", False):

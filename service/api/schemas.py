@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ..support import check_intrinsics, check_pose
+from ..support import POSE_EXACT, POSE_TOLERANCE, check_intrinsics, check_pose
 
 Matrix = list[list[float]]
 
@@ -38,9 +38,7 @@ class PoseOptions(BaseModel):
     @field_validator("prior_pose")
     @classmethod
     def _prior(cls, v):
-        if v is not None:
-            check_pose(v)
-        return v
+        return None if v is None else check_pose(v).tolist()
 
 
 # ----------------------------------------------------------------------------------- objects
@@ -65,6 +63,13 @@ class ObjectInfo(BaseModel):
     size_bytes: int = Field(description="stored image bytes")
     estimator: str = Field(description="estimator the object was prepared for at upload")
     image_names: list[str]
+    pose_projected_views: list[int] = Field(
+        [], description=f"views whose uploaded rotation deviated from a rotation by more than "
+                        f"{POSE_EXACT:g} (at most {POSE_TOLERANCE:g} is accepted) and was "
+                        f"replaced by the nearest one")
+    max_pose_deviation: float = Field(
+        0.0, description="the largest deviation of an uploaded rotation: max of "
+                         "|R^T R - I| and |det R - 1|")
     loaded: bool = Field(description="a prepared estimator is in this process's memory")
 
 

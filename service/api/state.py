@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-import contextlib
-import importlib
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..estimators import EstimatorOptions, available, build_estimator
+from ..cascade.manifest import model_dir
+from ..estimators import EstimatorOptions, available, build_estimator, estimator_class
+from ..estimators.base import EstimatorParams, OptionsError
 from ..geometry import camera_centers, farthest_point_sampling
 from ..settings import Settings
-from ..store import ObjectRecord, ObjectStore, open_store
+from ..store import ObjectRecord, ObjectStore, StoreError, open_store
 from ..support import Manifest, SupportSet, support_set_from_manifest
 from .inputs import InputError, check_principal_point, decode_checked
 from .metrics import Metrics
@@ -25,12 +24,6 @@ from .runtime import EstimatorCache, Prepared, WorkQueue
 
 log = logging.getLogger("service.api")
 
-MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
-
-
-def model_manifest_path() -> Path:
-    """service/models/manifest.json, or $CAS6D_MODEL_DIR/manifest.json (as the cascade reads)."""
-    return Path(os.environ.get("CAS6D_MODEL_DIR", MODEL_DIR)) / "manifest.json"
 
 
 @dataclass
@@ -42,6 +35,7 @@ class Service:
     metrics: Metrics = field(default_factory=Metrics)
     estimator_error: str | None = None
     estimators: list[str] = field(default_factory=list)
+    estimator_params: EstimatorParams | None = None  # the configured options, checked
 
     # ------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -71,25 +65,27 @@ class Service:
 
     def load_estimators(self) -> None:
         try:
-            for mod in self.settings.extra_modules():
-                importlib.import_module(mod)
+            self.estimator_params = self.settings.estimator_params()
+        except KeyError:
             self.estimators = available()
-        except Exception as exc:  # keep serving health/ready; /readyz says why
-            self.estimator_error = f"cannot load estimators: {type(exc).__name__}: {exc}"
-            log.error(self.estimator_error)
-            return
-        if self.settings.estimator not in self.estimators:
             self.estimator_error = (f"estimator {self.settings.estimator!r} is not registered;"
                                     f" available: {self.estimators}")
             log.error(self.estimator_error)
             return
+        except OptionsError as exc:
+            self.estimator_error = f"invalid CAS6D_ESTIMATOR_OPTIONS: {exc}"
+            log.error(self.estimator_error)
+            return
+        except Exception as exc:  # keep serving health/ready; /readyz says why
+            self.estimator_error = f"cannot load estimators: {type(exc).__name__}: {exc}"
+            log.error(self.estimator_error)
+            return
+        self.estimators = available()
         self.check_estimator_ready()
 
     def check_estimator_ready(self) -> str | None:
         """Optional hook: an estimator class may define `check_ready()` (classmethod) that
         raises when its models cannot be loaded; /readyz reports the reason."""
-        from ..estimators import estimator_class
-
         cls = estimator_class(self.settings.estimator)
         hook = getattr(cls, "check_ready", None)
         if hook is None:
@@ -132,46 +128,30 @@ class Service:
             raise ApiProblem(422, f"{len(errors)} support image(s) failed the checks", errors)
         return support_set_from_manifest(manifest, decoded), sizes
 
-    # ------------------------------------------------------------ prepared support on disk
-    def prepared_path(self, object_id: str, version: int) -> Path:
-        """Per-object preprocessing of the learned cascade (crops, rotations, all support
-        features), keyed by object version and the feature network's sha256."""
-        tag = "none"
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            tag = json.loads(model_manifest_path().read_text())["files"]["features"]["sha256"][:16]
-        return Path(self.settings.store) / "prepared" / f"{object_id}@{version}-{tag}.npz"
-
-    def save_prepared(self, object_id: str, version: int, prepared: Prepared) -> None:
-        data = getattr(prepared.estimator, "prepared", None)
-        if data is None or not hasattr(data, "save"):
+    # ------------------------------------------------------------ prepared support kept
+    def keep_prepared(self, record: ObjectRecord, prepared: Prepared) -> None:
+        """Keep the estimator's per-object preparation in the store, when it has one, so a
+        restarted server reads it instead of recomputing it."""
+        est = prepared.estimator
+        key = type(est).prepared_key()
+        if key is None or est.prepared is None:
             return
-        path = self.prepared_path(object_id, version)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            data.save(tmp)
-            os.replace(tmp, path)  # readers see the old file or the whole new one
-        except OSError as exc:
-            log.warning("could not keep prepared support of %s on disk: %s", object_id, exc)
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+            self.store.save_prepared(record.id, record.version, key, est.save_prepared)
+        except (OSError, StoreError) as exc:
+            log.warning("could not keep the prepared support of %s: %s", record.id, exc)
 
-    def load_prepared(self, object_id: str, version: int):
-        from ..cascade.prepare import PreparedSupport
-
-        path = self.prepared_path(object_id, version)
-        if not path.is_file() or not self.estimator_name.startswith("cascade"):
+    def kept_prepared(self, record: ObjectRecord) -> Any:
+        """The preparation kept for this object version, or None (none, or unreadable)."""
+        cls = estimator_class(self.estimator_name)
+        key = cls.prepared_key()
+        if key is None:
             return None
         try:
-            return PreparedSupport.load(path)
-        except (OSError, ValueError, KeyError) as exc:  # stale format or damaged: rebuild
-            log.warning("ignoring prepared support %s: %s", path, exc)
+            return self.store.load_prepared(record.id, record.version, key, cls.load_prepared)
+        except (OSError, ValueError, KeyError, StoreError) as exc:  # stale format or damaged
+            log.warning("ignoring the kept preparation of %s: %s", record.id, exc)
             return None
-
-    def drop_prepared(self, object_id: str) -> None:
-        for p in (Path(self.settings.store) / "prepared").glob(f"{object_id}@*.npz"):
-            with contextlib.suppress(OSError):
-                p.unlink()
 
     def prepare(self, support: SupportSet, trigger: str, prepared_data=None) -> Prepared:
         """Build the configured estimator; failures -> 422 (the support set is unusable).
@@ -185,13 +165,10 @@ class Service:
                              headers={"Retry-After": str(self.settings.retry_after_s)})
         t0 = time.perf_counter()
         try:
-            extra = self.settings.estimator_extra()
-            stages = extra.pop("stages", None)
-            if prepared_data is not None:
-                extra["prepared"] = prepared_data
             est = build_estimator(self.estimator_name, support,
                                   EstimatorOptions(top_k=self.settings.default_top_k,
-                                                   stages=stages, extra=extra))
+                                                   extra=self.estimator_params,
+                                                   prepared=prepared_data))
         except (KeyError, ImportError) as exc:
             raise ApiProblem(503, f"estimator unavailable: {exc}", [("estimator", str(exc))],
                              slug="not-ready", title="Service not ready") from exc
@@ -202,7 +179,7 @@ class Service:
             raise ApiProblem(422, msg, [("manifest.views", msg)],
                              slug="unusable-support-set", title="Unusable support set") from exc
         ms = (time.perf_counter() - t0) * 1000.0
-        if prepared_data is not None and getattr(est, "prepared", None) is not prepared_data:
+        if prepared_data is not None and est.prepared is not prepared_data:
             trigger = "stale"
         self.metrics.builds.observe(ms / 1000.0, trigger)
         return Prepared(est, ms)
@@ -224,18 +201,18 @@ class Service:
             stored = self.store.load(record.id)
             manifest = Manifest.model_validate(stored.manifest)
             support, _ = self.decode_support(manifest, stored.images)
-            data = self.load_prepared(record.id, record.version)
+            data = self.kept_prepared(record)
             prepared = self.prepare(support, "disk" if data is not None else "lazy", data)
-            # kept when new, or when the estimator rebuilt the kept one (prepared for other
-            # settings, e.g. `grey_surroundings`)
-            if data is None or getattr(prepared.estimator, "prepared", None) is not data:
-                self.save_prepared(record.id, record.version, prepared)
+            # kept when new, or when the estimator rebuilt the kept one (made for other
+            # settings, e.g. other `rotations_deg`)
+            if data is None or prepared.estimator.prepared is not data:
+                self.keep_prepared(record, prepared)
             return prepared
 
         return self.cache.get_or_build((record.id, record.version), build)
 
     def model_versions(self) -> tuple[dict[str, str | None] | None, str | None]:
-        path = model_manifest_path()
+        path = model_dir() / "manifest.json"
         if not path.is_file():
             return None, None
         try:

@@ -1,6 +1,6 @@
 """Query path: detector peaks -> checked and framed by the selector -> selector top-K ->
-K candidates through the refiner stages -> best.  An external box (another detector's)
-or K external poses (an initialiser's, a tracker's) can stand in for the front end.
+K candidates through the refiner stages -> best.  K external poses (an initialiser's, a
+tracker's) can stand in for the front end.
 
 All geometry comes from `service.geometry`; the networks are reached only
 through `StageRunners`, so this file is the single orchestration for the
@@ -20,9 +20,7 @@ from ..colour import colour_map
 from ..geometry import (
     CROP_FILL,
     CropWarp,
-    aligned_crop,
     camera_center,
-    grey_outside,
     initial_pose,
     inplane_angle,
     object_crop,
@@ -128,7 +126,6 @@ class Selection(NamedTuple):
     logits: np.ndarray  # (N,R) per view and prepared rotation
     residual: np.ndarray  # (N,R) in-plane residual angles, radians
     view_score: np.ndarray  # (N,) ranks the views: the best logit, or fused with the trunk
-    trunk_cosine: np.ndarray | None = None  # (N,R) the trunk map's cosine, when computed
 
 
 @dataclass
@@ -140,9 +137,9 @@ class Candidate:
     stage_poses: list
     confidence: float = float("nan")
     view_score: float = float("nan")  # the view's `Selection.view_score`
-    appearance: float = float("nan")  # `CascadePipeline.appearance`, when computed
 
 
+DEFAULT_TOP_K = 3
 _SELECTOR_READS = ("f8", "s8", "t16")  # the feature maps `selector_logits` may read
 
 
@@ -221,19 +218,9 @@ class CascadePipeline:
         detector alone takes the wrong blob for 12-34 % of the LM-O queries; the selector
         compares the candidate crop with every support view."""
         outs = self._crop_logits(prep, image, K, [(d.center, d.scale) for d in dets])
-        i = int(np.argmax([self.crop_evidence(o) + d.logit for o, d in zip(outs, dets,
-                                                                             strict=True)]))
+        i = int(np.argmax([crop_evidence(o) + d.logit for o, d in zip(outs, dets,
+                                                                        strict=True)]))
         return dets[i], outs[i]
-
-    def crop_evidence(self, sel: Selection) -> float:
-        """How much a query crop looks like the support views, framed as they are: the
-        log-sum-exp of the selector's logits, plus `CascadeConfig.evidence_trunk_weight` x
-        the trunk map's best cell-wise cosine when that was computed.  The check and the
-        box search compare crops of one query by it."""
-        e = _logsumexp(sel.logits)
-        if self.cfg.evidence_trunk_weight > 0 and sel.trunk_cosine is not None:
-            e += self.cfg.evidence_trunk_weight * float(np.max(sel.trunk_cosine))
-        return e
 
     def _crop(self, image: np.ndarray, K: np.ndarray, centre, scale: float) -> np.ndarray:
         return ray_crop(K, centre, scale, size=self.cfg.crop_size).warp(image)
@@ -279,24 +266,19 @@ class CascadePipeline:
         against every support view, or only against `views`.  The views are ranked by the
         best logit, fused with the frozen trunk's stride-16 cosine (`retrieval.py`) when
         the model exports that map and `CascadeConfig.trunk_weight` > 0.  Against a subset
-        of `views` (the box search) the score is the best logit, and the trunk's cosine is
-        computed only when `crop_evidence` reads it (`evidence_trunk_weight` > 0): work on
-        the hot path that nothing reads is skipped."""
+        of `views` (the box search, which reads only the logits) the score is the best
+        logit and the trunk's cosine is not computed."""
         f8, dirs = prep.selector_f8, prep.view_dirs
         if views is not None:
             f8, dirs = f8[views], dirs[views]
         logits, residual = self.runners.select(selector_map(crop), f8[None], dirs[None])
         logits, residual = logits[0], residual[0]
         score = logits.max(1)
-        fuse = views is None and self.cfg.trunk_weight > 0 and len(score) > 1
-        cosine = None
-        if ("t16" in crop and prep.rot_t16.size
-                and (fuse or self.cfg.evidence_trunk_weight > 0)):
-            support = prep.unit_t16 if views is None else prep.unit_t16[views]
-            cosine = unit_cosine(unit_channels(crop["t16"][0], 0), support)
-            if fuse:
-                score = fused_view_scores(logits, cosine, self.cfg.trunk_weight)
-        return Selection(logits, residual, score, cosine)
+        if (views is None and self.cfg.trunk_weight > 0 and len(score) > 1
+                and "t16" in crop and prep.rot_t16.size):
+            cosine = unit_cosine(unit_channels(crop["t16"][0], 0), prep.unit_t16)
+            score = fused_view_scores(logits, cosine, self.cfg.trunk_weight)
+        return Selection(logits, residual, score)
 
     def search_box(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
                    det: Detection, view_score: np.ndarray) -> Detection:
@@ -318,38 +300,32 @@ class CascadePipeline:
             diam = scale * CROP_FILL * self.cfg.crop_size
             boxes = [(centre + frac * diam * np.array([dx, dy]), scale * 2.0 ** (ls * step))
                      for ls in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-            evidence = [self.crop_evidence(o)
+            evidence = [crop_evidence(o)
                         for o in self._crop_logits(prep, image, K, boxes, views)]
             centre, scale = boxes[int(np.argmax(evidence))]
         return Detection(centre, scale, det.score, det.logit)
 
     def refine(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-               cands: list[Candidate], stages: int, exclude_views=()) -> None:
-        """Move each candidate's pose through `stages` refiner stages (in place).
-        `exclude_views`: support views the refiner may not read (a support photo refined
-        as a query must not be its own reference)."""
+               cands: list[Candidate], stages: int) -> None:
+        """Move each candidate's pose through `stages` refiner stages (in place)."""
         size, n_sup = self.cfg.crop_size, self.cfg.refiner_supports
         exact = self.cfg.align == "exact"
-        box = self._grey_box(prep, exact)
         q_warps = [object_crop(K, c.pose, size=size) for c in cands]
         poses = [w.pose_to_crop(c.pose) for w, c in zip(q_warps, cands, strict=True)]
         q_imgs = [w.warp(image) for w in q_warps]
-        if box is not None:  # the query's surroundings as the starting pose places the box
-            q_imgs = [grey_outside(q, w.K, p, box) for q, w, p in zip(q_imgs, q_warps, poses,
-                                                                       strict=True)]
         q_maps = self.runners.features(to_chw(np.stack(q_imgs)))
         # support crops turned to each candidate's in-plane orientation: exactly (features of
         # freshly cut crops) or to the nearest prepared rotation (features cached per object)
         crops = prep.crops
         s_Ks, s_poses, s_imgs, s_idx = [], [], [], []
         for pose_c, c in zip(poses, cands, strict=True):
-            near = nearest_views(prep, c.pose, n_sup, exclude_views)
+            near = nearest_views(prep, c.pose, n_sup)
             vk, pk = [], []
             for j in near:
                 angle = inplane_angle(pose_c[:, :3], prep.crop_pose[j][:, :3])
                 if exact:
                     img, kk, pp = crops.turned(j, angle, size)
-                    s_imgs.append(img if box is None else grey_outside(img, kk, pp, box))
+                    s_imgs.append(img)
                 else:
                     r = int(np.argmin(np.abs(np.angle(np.exp(1j * (prep.rotations - angle))))))
                     kk, pp = crops.turned_camera(j, float(prep.rotations[r]), size)
@@ -374,95 +350,26 @@ class CascadePipeline:
             residual, _, conf = self.runners.refine(s, q_maps[s], sm, *stack_grids(inputs))
             if s + 1 in self.cfg.rotation_only_stages:
                 residual = residual * np.array([1, 1, 1, 0, 0, 0], residual.dtype)
-            if s + 1 in self.cfg.fixed_depth_stages:
-                residual = residual * np.array([1, 1, 1, 1, 1, 0], residual.dtype)
             for i, x in enumerate(inputs):
                 poses[i] = x.apply(residual[i])
                 cands[i].pose = q_warps[i].pose_from_crop(poses[i])
                 cands[i].stage_poses.append(cands[i].pose)
                 cands[i].confidence = _sigmoid(float(conf[i]))
 
-    def _grey_box(self, prep: PreparedSupport, exact: bool) -> np.ndarray | None:
-        """The normalised box outside which the refiner's crops are greyed, or None (off, or
-        no extent box).  Cached support maps must have been greyed with the same box."""
-        scale = self.cfg.refiner_grey_scale(len(prep.box_n) > 0)
-        if not scale:
-            return None
-        if not exact and prep.grey_box_scale != scale:
-            raise ValueError(f"the prepared support's refiner maps were greyed with box scale "
-                             f"{prep.grey_box_scale} (0: not greyed), the config asks for "
-                             f"{scale}; prepare the object again")
-        return prep.grey_box(scale)
-
-    def appearance(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-                   cands: list[Candidate]) -> None:
-        """Set each candidate's `appearance`: how much the query, cut at the candidate's pose
-        and turned in-plane to the nearest support views' crops (`aligned_crop`), looks like
-        them, as the frozen trunk sees it (the best of the cell-wise cosines of its t16 map
-        with theirs over the `appearance_views` nearest views).  A right pose frames and
-        turns the object as a nearby support view does; a wrong one does not.  Nothing is
-        set when the model does not export t16."""
-        if not (prep.rot_t16.size and "t16" in self.runners.feature_outputs):
-            return
-        size, up, n = self.cfg.crop_size, self._upright(prep), self.cfg.appearance_views
-        crops, near = [], []
-        for c in cands:
-            views = nearest_views(prep, c.pose, n)
-            crops += [aligned_crop(K, c.pose, prep.crop_pose[j][:, :3], size).warp(image)
-                      for j in views]
-            near.append(views)
-        t16 = named_maps(self.runners.feature_outputs,
-                         self.runners.features(to_chw(np.stack(crops))))["t16"]
-        t16 = unit_channels(t16, 1).reshape(len(cands), len(near[0]), *t16.shape[1:])
-        for c, views, maps in zip(cands, near, t16, strict=True):
-            c.appearance = max(float(unit_cosine(m, prep.unit_t16[j, up][None, None])[0, 0])
-                               for m, j in zip(maps, views, strict=True))
-
-    def true_pose_drift(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray,
-                        truth: np.ndarray, stages: int | None = None,
-                        exclude_views=()) -> list[float]:
-        """Each stage's log2 depth change (`log2_depth_change`) of the known pose `truth`
-        (normalised frame) chained through `stages` refiner stages: from the truth any
-        change is the refiner's drift."""
-        stages = self.cfg.stages if stages is None else stages
-        stages = min(stages, len(self.runners.refiner_sizes))
-        truth = np.asarray(truth, float)
-        c = Candidate(-1, 0.0, float("nan"), truth, [truth])
-        self.refine(prep, image, np.asarray(K, float), [c], stages, exclude_views)
-        return [log2_depth_change(p, truth) for p in c.stage_poses[1:]]
-
-    def support_depth_drift(self, prep: PreparedSupport, views, stages: int | None = None
-                            ) -> np.ndarray:
-        """(n,) log2 depth change of the refiner's last stage from each support photo's known
-        pose, the photo refined as a query with itself left out of its references.  `views`:
-        (index in the support set, image, K, normalised pose) per photo.  The refiner's
-        systematic depth error on photos of this object, in these surroundings, read where
-        the truth is known."""
-        return np.asarray([self.true_pose_drift(prep, image, K, pose, stages, [i])[-1]
-                           for i, image, K, pose in views])
-
     # ---- whole query ----
     def run(self, prep: PreparedSupport, image: np.ndarray, K: np.ndarray, *,
             top_k: int | None = None, stages: int | None = None,
-            prior_pose: np.ndarray | None = None, box: Detection | None = None,
-            depth_bias: float = 0.0) -> dict:
+            prior_pose: np.ndarray | None = None) -> dict:
         """Returns {'detection', 'candidates' (best first), 'timing_ms'}; poses normalised.
-        `box`: the object's centre and scale found by another detector; the selector takes
-        its views on that box's crop (no detection, check or search).  `depth_bias`: the
-        refiner's log2 depth drift on this object (`support_depth_drift`), taken off every
-        refined pose along its ray (the last stage's pose is reported so corrected)."""
+        `prior_pose`: one (3,4) or K (K,3,4) normalised poses to refine instead of the
+        front end's (a tracker's, an initialiser's)."""
         t0 = time.perf_counter()
         timing = {}
-        top_k = top_k or self.cfg.top_k
+        top_k = top_k or DEFAULT_TOP_K
         stages = self.cfg.stages if stages is None else stages
         stages = min(stages, len(self.runners.refiner_sizes))
         det = None
-        if prior_pose is None and box is not None:
-            t1 = time.perf_counter()
-            det = box
-            cands = self.select(prep, image, K, det, top_k)
-            timing["selector"] = _ms(t1)
-        elif prior_pose is None:
+        if prior_pose is None:
             dets = self.detect(prep, image, self.cfg.detect_peaks)
             timing["detector"] = _ms(t0)
             t1 = time.perf_counter()
@@ -482,25 +389,11 @@ class CascadePipeline:
         t2 = time.perf_counter()
         if stages > 0:
             self.refine(prep, image, K, cands, stages)
-            if depth_bias:
-                for c in cands:
-                    c.pose = depth_scaled(c.pose, -depth_bias)
-                    c.stage_poses[-1] = c.pose
         timing["refiner"] = _ms(t2)
         if self.cfg.rank == "consensus":
             order = consensus_order(np.stack([c.pose[:, :3] for c in cands]),
-                                    [c.view_score if self.cfg.consensus_weights == "view_score"
-                                     else c.select_logit for c in cands],
-                                    self.cfg.consensus_deg)
+                                    [c.select_logit for c in cands], self.cfg.consensus_deg)
             cands = [cands[i] for i in order]
-        elif stages > 0 and self.cfg.rank == "confidence":
-            cands.sort(key=lambda c: -c.confidence)
-        elif self.cfg.rank == "appearance":
-            t3 = time.perf_counter()
-            self.appearance(prep, image, K, cands)
-            if all(np.isfinite(c.appearance) for c in cands):
-                cands.sort(key=lambda c: -c.appearance)
-            timing["ranker"] = _ms(t3)
         timing["total"] = _ms(t0)
         return {"detection": det, "candidates": cands, "timing_ms": timing}
 
@@ -509,29 +402,18 @@ class CascadePipeline:
         return int(np.argmin(np.abs(prep.rotations)))
 
 
-def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int, exclude=()) -> np.ndarray:
+def nearest_views(prep: PreparedSupport, pose: np.ndarray, n: int) -> np.ndarray:
     """The `n` support views whose viewing directions are nearest the camera's of a
-    normalised pose, nearest first (the refiner's supports, the appearance's references),
-    leaving out the views in `exclude`."""
+    normalised pose, nearest first (the refiner's references)."""
     d = camera_center(pose)
-    cos = prep.view_dirs @ (d / np.linalg.norm(d))
-    order = np.argsort(-cos)
-    if len(exclude):
-        order = order[~np.isin(order, np.asarray(exclude, int))]
-    return order[:n]
+    return np.argsort(-(prep.view_dirs @ (d / np.linalg.norm(d))))[:n]
 
 
-def log2_depth_change(pose: np.ndarray, start: np.ndarray) -> float:
-    """How far `pose` moved from `start` along the ray, log2 of the distance ratio."""
-    return float(np.log2(np.linalg.norm(pose[:, 3]) / np.linalg.norm(start[:, 3])))
-
-
-def depth_scaled(pose: np.ndarray, log2_factor: float) -> np.ndarray:
-    """The pose moved along its viewing ray to 2^log2_factor times its distance (the object
-    centre projects where it did; rotation kept)."""
-    out = np.array(pose, float)
-    out[:, 3] *= 2.0 ** log2_factor
-    return out
+def crop_evidence(sel: Selection) -> float:
+    """How much a query crop looks like the support views, framed as they are: the
+    log-sum-exp of the selector's logits.  The detection check and the box search compare
+    crops of one query by it."""
+    return _logsumexp(sel.logits)
 
 
 def _ms(t: float) -> float:

@@ -10,9 +10,7 @@ when the model has a retrieval path), and the refiner
 feature network on freshly turned crops per query.  When the model exports the frozen
 trunk's stride-16 map (t16), it is kept too, for ranking the views (`retrieval.py`).  The
 finer maps and t16 are kept in float16 (the pyramid's are 90 % of the bytes; the cast
-changes features by < 1e-3).  With `CascadeConfig.grey_surroundings` the refiner's maps
-(stride 8/4/2) come from the same crops greyed outside the projected extent box instead,
-and the detector and selector keep reading the photos' stride-8 maps.
+changes features by < 1e-3).
 """
 
 from __future__ import annotations
@@ -29,9 +27,7 @@ from ..geometry import (
     CROP_FILL,
     ObjectFrame,
     camera_center,
-    grey_outside,
     object_crop,
-    scaled_box,
     sub_crop,
 )
 from ..geometry.sampling import farthest_point_sampling
@@ -40,7 +36,7 @@ from .config import CascadeConfig
 from .retrieval import unit_channels
 from .runners import StageRunners, named_maps
 
-FORMAT_VERSION = 6  # 3: colour_lr; 4: rot_s8; 5: rot_t16; 6: box_n, grey_box_scale, refine_f8
+FORMAT_VERSION = 7  # 3: colour_lr; 4: rot_s8; 5: rot_t16; 6: box_n; 7: no greyed maps
 
 
 @dataclass
@@ -66,10 +62,6 @@ class PreparedSupport:
     # empty when the model does not export them (the views are ranked by the selector alone)
     rot_t16: np.ndarray
     box_n: np.ndarray  # (8, 3) the extent box's corners, normalised frame; (0, 3) unknown
-    # the box scale the refiner's maps were greyed with (`CascadeConfig.grey_box_scale`), 0:
-    # not greyed; then refine_f8 is empty and the refiner reads rot_f8 with the detector
-    grey_box_scale: float
-    refine_f8: np.ndarray  # (N, R, C, 16, 16) the refiner's stride-8 maps when greyed
 
     @property
     def selector_f8(self) -> np.ndarray:
@@ -84,8 +76,7 @@ class PreparedSupport:
 
     def rot_maps(self, level: int) -> np.ndarray:
         """The refiner's pyramid level 0/1/2 (stride 8/4/2) of every (view, rotation)."""
-        f8 = self.refine_f8 if self.refine_f8.size else self.rot_f8
-        return (f8, self.rot_f4, self.rot_f2)[level]
+        return (self.rot_f8, self.rot_f4, self.rot_f2)[level]
 
     @property
     def crops(self) -> SupportCrops:
@@ -96,10 +87,6 @@ class PreparedSupport:
     def frame(self) -> ObjectFrame:
         corners = self.box_n * (self.diameter / 2) + self.center if len(self.box_n) else None
         return ObjectFrame(self.center, float(self.diameter), self.up, corners)
-
-    def grey_box(self, factor: float) -> np.ndarray | None:
-        """The normalised extent box scaled by `factor`, or None when the box is unknown."""
-        return scaled_box(self.box_n, factor) if len(self.box_n) else None
 
     def save(self, path: str | Path) -> None:
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
@@ -113,7 +100,6 @@ class PreparedSupport:
                                  f"{FORMAT_VERSION}; prepare the object again")
             data = {f.name: z[f.name] for f in fields(PreparedSupport)}
         data["diameter"] = float(data["diameter"])
-        data["grey_box_scale"] = float(data["grey_box_scale"])
         return PreparedSupport(**data)
 
 
@@ -158,19 +144,10 @@ def support_crops(images, Ks, poses_n, up: np.ndarray, size: int) -> SupportCrop
                         np.stack(crop_pose), np.stack(dirs).astype(np.float32))
 
 
-def rotated_crops(crops: SupportCrops, rotations, size: int,
-                  grey_box: np.ndarray | None = None) -> np.ndarray:
-    """(N, R, size, size, 3) uint8: every view turned by every selector rotation; with
-    `grey_box` (normalised corners), each greyed outside the box's projection."""
-    return np.stack([[turned_image(crops, i, a, size, grey_box) for a in rotations]
+def rotated_crops(crops: SupportCrops, rotations, size: int) -> np.ndarray:
+    """(N, R, size, size, 3) uint8: every view turned by every selector rotation."""
+    return np.stack([[crops.turned(i, a, size)[0] for a in rotations]
                      for i in range(len(crops.wide_crops))])
-
-
-def turned_image(crops: SupportCrops, i: int, angle: float, size: int,
-                 grey_box: np.ndarray | None = None) -> np.ndarray:
-    """View i's crop turned by `angle`, greyed outside `grey_box`'s projection when given."""
-    img, K, pose = crops.turned(i, angle, size)
-    return img if grey_box is None else grey_outside(img, K, pose, grey_box)
 
 
 def prepare_support(support: SupportSet, runners: StageRunners,
@@ -186,14 +163,9 @@ def prepare_support(support: SupportSet, runners: StageRunners,
     maps = batched_features(runners, rot_images.reshape(n * r, size, size, 3))
     box_n = (frame.normalise_points(frame.corners) if frame.corners is not None
              else np.zeros((0, 3)))
-    grey_scale = cfg.refiner_grey_scale(len(box_n) > 0)
-    refine = maps
-    if grey_scale:
-        greyed = rotated_crops(crops, rotations, size, scaled_box(box_n, grey_scale))
-        refine = batched_features(runners, greyed.reshape(n * r, size, size, 3))
 
-    def per_view(name: str, source: dict | None = None) -> np.ndarray:
-        m = (maps if source is None else source).get(name)
+    def per_view(name: str) -> np.ndarray:
+        m = maps.get(name)
         return m.reshape(n, r, *m.shape[1:]) if m is not None else np.zeros(0, np.float32)
 
     return PreparedSupport(
@@ -201,12 +173,10 @@ def prepare_support(support: SupportSet, runners: StageRunners,
         order=farthest_point_sampling(crops.view_dirs, n), wide_crops=crops.wide_crops,
         wide_K=crops.wide_K, crop_K=crops.crop_K, crop_pose=crops.crop_pose,
         view_dirs=crops.view_dirs, rot_f8=per_view("f8"), rotations=rotations,
-        rot_f4=per_view("f4", refine), rot_f2=per_view("f2", refine),
+        rot_f4=per_view("f4"), rot_f2=per_view("f2"),
         colour_lr=colour_model([v.image for v in support.views], [v.K for v in support.views],
                                support.normalised_poses(), neutral=True),
         rot_s8=per_view("s8"), rot_t16=per_view("t16"), box_n=box_n,
-        grey_box_scale=float(grey_scale),
-        refine_f8=per_view("f8", refine) if grey_scale else np.zeros(0, np.float32),
     )
 
 

@@ -36,7 +36,7 @@ def consensus_order(rotations: np.ndarray, logits, tau_deg: float) -> np.ndarray
     """Candidate indices, highest consensus score first; ties keep the given order.  Without
     a finite selector logit for every candidate (external priors, `init="template"`) the
     given order is kept: with equal weights the agreement alone ranked the template
-    candidates worse than their initialiser did (LM-O, first 50 queries per object)."""
+    candidates worse than their initialiser's own order did on LM-O."""
     lg = np.asarray(logits, float)
     if not (lg.size and np.all(np.isfinite(lg))):
         return np.arange(len(lg))

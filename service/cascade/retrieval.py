@@ -3,8 +3,8 @@
 On LM-O true boxes the trained selector was no better held out than the plain cosine of
 the maps it reads, while the cosine of the frozen ImageNet trunk's stride-16 map (no
 synthetic training has touched it) was level or ahead; the two scores standardised over
-the views and added chose the nearest support view more often than either alone
-(README, "the selector on true boxes").  `CascadePipeline.selector_logits` ranks views by
+the views and added chose the nearest support view more often than either alone.
+`CascadePipeline.selector_logits` ranks views by
 `fused_view_scores` when the model exports the trunk map (`t16`).
 """
 

@@ -5,7 +5,7 @@
 
 The folder holds `manifest.json` and the original image files; `queries.json`
 beside it lists other frames with their K and ground-truth pose, for trying
-the service by hand (README) and for client examples.
+the service by hand and for client examples.
 """
 
 from __future__ import annotations

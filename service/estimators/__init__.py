@@ -4,20 +4,26 @@ from .base import (
     Candidate,
     Estimator,
     EstimatorOptions,
+    EstimatorParams,
+    OptionsError,
     PoseEstimate,
     available,
     build_estimator,
     estimator_class,
     register,
+    validate_options,
 )
 
 __all__ = [
     "Candidate",
     "Estimator",
     "EstimatorOptions",
+    "EstimatorParams",
+    "OptionsError",
     "PoseEstimate",
     "available",
     "build_estimator",
     "estimator_class",
     "register",
+    "validate_options",
 ]

@@ -7,32 +7,62 @@ interface for any runners; the PyTorch twin (`cascade-torch`, in
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import threading
 from functools import lru_cache
-from pathlib import Path
+from typing import IO, Literal
 
 import numpy as np
+from pydantic import Field
 
 from ..cascade import CascadeConfig, CascadePipeline, StageRunners, prepare_support
-from ..cascade.manifest import load_manifest
+from ..cascade.manifest import MODEL_DIR, load_manifest, model_dir
 from ..cascade.onnx_runners import OnnxRunners
-from ..cascade.pipeline import Detection
 from ..cascade.prepare import PreparedSupport
-from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
+from .base import Candidate, Estimator, EstimatorOptions, EstimatorParams, PoseEstimate, register
+from .nearest_view import NearestViewEstimator, NearestViewOptions
 
-MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+__all__ = ["MODEL_DIR", "CascadeEstimator", "CascadeOptions", "model_dir"]
 _lock = threading.Lock()
-INITS = ("learned", "template", "template_box")
+
+
+class CascadeOptions(CascadeConfig, EstimatorParams):
+    """Options of the cascade: the pipeline's settings (`CascadeConfig`), defaults from the
+    model where it has them, and how the initial poses and onnxruntime are set up."""
+
+    stages: int | None = Field(
+        None, ge=0, description="refiner stages to run; default: all of the model's")
+    rotations_deg: tuple[float, ...] | None = Field(
+        None, min_length=1,
+        description="in-plane rotations the support crops are prepared at, degrees; "
+                    "default: the model's")
+    init: Literal["learned", "template"] = Field(
+        "learned",
+        description="initial poses from the learned detector, check and search (learned), "
+                    "or the K candidates of nearest-view for the learned refiner (template)")
+    template_options: NearestViewOptions = Field(
+        default_factory=NearestViewOptions, description="options of the template initialiser")
+    threads: int | None = Field(
+        None, ge=1, le=256,
+        description="onnxruntime threads per session; the server sets the cores divided by "
+                    "the workers")
+    spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
+    arena: bool = Field(False, description="onnxruntime's CPU memory arena")
+
+    def config(self, model_stages: int, model_rotations: tuple[float, ...]) -> CascadeConfig:
+        """The pipeline's settings, with the model's stages and rotations where unset."""
+        fields = self.model_dump(include=set(CascadeConfig.model_fields))
+        fields["stages"] = model_stages if self.stages is None else self.stages
+        fields["rotations_deg"] = self.rotations_deg or model_rotations
+        return CascadeConfig(**fields)
 
 
 def _prepared_for(prep: PreparedSupport, cfg: CascadeConfig) -> bool:
-    """Whether a kept preparation's refiner maps were greyed as `cfg` asks (or not at all)."""
-    return prep.grey_box_scale == cfg.refiner_grey_scale(len(prep.box_n) > 0)
-
-
-def model_dir() -> Path:
-    return Path(os.environ.get("CAS6D_MODEL_DIR", MODEL_DIR))
+    """Whether a kept preparation was made at the rotations `cfg` asks for."""
+    rotations = np.radians(np.asarray(cfg.rotations_deg, float))
+    return prep.rotations.shape == rotations.shape and np.allclose(prep.rotations, rotations)
 
 
 @lru_cache(maxsize=4)
@@ -44,69 +74,24 @@ def onnx_runners(path: str, threads: int | None, spinning: bool,
 
 
 class CascadeEstimator(Estimator):
+    Options = CascadeOptions
+    params: CascadeOptions
+
     def __init__(self, support, options: EstimatorOptions | None = None):
         super().__init__(support, options)
-        extra = self.options.extra
         self.runners = self.make_runners()
-        base = CascadeConfig()
-        cfg = CascadeConfig(
-            top_k=self.options.top_k,
-            stages=len(self.runners.refiner_sizes) if self.options.stages is None
-            else int(self.options.stages),
-            detect_max_sides=tuple(extra.get("detect_max_sides", base.detect_max_sides)),
-            align=extra.get("align", base.align),
-            rotations_deg=tuple(extra.get("rotations_deg", self.rotations_deg())),
-            rank=extra.get("rank", base.rank),
-            consensus_deg=float(extra.get("consensus_deg", base.consensus_deg)),
-            rotation_only_stages=tuple(int(v) for v in extra.get(
-                "rotation_only_stages", base.rotation_only_stages)),
-            fixed_depth_stages=tuple(int(v) for v in extra.get(
-                "fixed_depth_stages", base.fixed_depth_stages)),
-            appearance_views=int(extra.get("appearance_views", base.appearance_views)),
-            consensus_weights=str(extra.get("consensus_weights", base.consensus_weights)),
-            box_search=tuple(tuple(float(v) for v in r)
-                             for r in extra.get("box_search", base.box_search)),
-            box_search_views=int(extra.get("box_search_views", base.box_search_views)),
-            detect_peaks=int(extra.get("detect_peaks", base.detect_peaks)),
-            trunk_weight=float(extra.get("trunk_weight", base.trunk_weight)),
-            evidence_trunk_weight=float(extra.get("evidence_trunk_weight",
-                                                  base.evidence_trunk_weight)),
-            grey_surroundings=bool(extra.get("grey_surroundings", base.grey_surroundings)),
-            grey_box_scale=float(extra.get("grey_box_scale", base.grey_box_scale)),
-            depth_calibration_views=int(extra.get("depth_calibration_views",
-                                                  base.depth_calibration_views)),
-        )
+        cfg = self.params.config(len(self.runners.refiner_sizes), self.rotations_deg())
         self.pipeline = CascadePipeline(self.runners, cfg)
-        self.prepared = extra.get("prepared")
+        self.prepared = self.options.prepared
         if self.prepared is None or not _prepared_for(self.prepared, cfg):
             self.prepared = prepare_support(support, self.runners, cfg)
-        self.depth_bias, self.depth_drift = 0.0, np.zeros(0)
-        if cfg.depth_calibration_views and cfg.stages:
-            self.depth_drift = self.pipeline.support_depth_drift(
-                self.prepared, self._calibration_views(support, cfg.depth_calibration_views))
-            self.depth_bias = float(np.median(self.depth_drift))
         # init="template": the classical detector + retrieval of `nearest-view` proposes the
-        # K initial poses and the learned refiner takes over; init="template_box": only its
-        # box (detection + local search), the learned selector picks the views on it
-        # (init="learned", the default: the learned detector, check and search)
-        self.init = extra.get("init", "learned")
-        if self.init not in INITS:
-            raise ValueError(f"option init must be one of {', '.join(map(repr, INITS))}, got "
-                             f"{self.init!r}")
+        # K initial poses and the learned refiner takes over
+        self.init = self.params.init
         self.initialiser = None
-        if self.init != "learned":
-            from .nearest_view import NearestViewEstimator
-
+        if self.init == "template":
             self.initialiser = NearestViewEstimator(support, EstimatorOptions(
-                top_k=self.options.top_k, extra=dict(extra.get("template_options", {}))))
-
-    def _calibration_views(self, support, n: int) -> list[tuple]:
-        """(index, image, K, normalised pose) of the first `n` support photos in the
-        preparation's FPS order of viewing directions, so the calibration sees the object
-        all round."""
-        poses = support.normalised_poses()
-        return [(int(i), support.views[i].image, support.views[i].K, poses[i])
-                for i in self.prepared.order[:n]]
+                top_k=self.options.top_k, extra=self.params.template_options))
 
     def make_runners(self) -> StageRunners:
         raise NotImplementedError
@@ -114,20 +99,20 @@ class CascadeEstimator(Estimator):
     def rotations_deg(self) -> tuple[float, ...]:
         return CascadeConfig().rotations_deg
 
+    def save_prepared(self, f: IO[bytes]) -> None:
+        self.prepared.save(f)
+
+    @classmethod
+    def load_prepared(cls, f: IO[bytes]) -> PreparedSupport:
+        return PreparedSupport.load(f)
+
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
         frame = self.prepared.frame
-        prior = self.options.extra.get("prior_pose")
-        prior_n = None if prior is None else frame.normalise_pose(np.asarray(prior, float))
-        init_box, init_ms, box = None, {}, None
-        if prior_n is None and self.init == "template_box":
-            found = self.initialiser.locate(image, K, init_ms)
-            init_ms = {f"template_{k}": v for k, v in init_ms.items()}
-            if found is None:
-                return PoseEstimate(None, 0.0, timing_ms=init_ms)
-            sims, centre, scale = found  # score: the template's best similarity
-            box = Detection(np.asarray(centre, float), float(scale),
-                            float(np.clip(sims.max(), 0.0, 1.0)))
-        elif prior_n is None and self.initialiser is not None:
+        prior = self.options.prior_pose
+        prior_n = None if prior is None else np.stack([
+            frame.normalise_pose(p) for p in np.asarray(prior, float).reshape(-1, 3, 4)])
+        init_box, init_ms = None, {}
+        if prior_n is None and self.initialiser is not None:
             first = self.initialiser.estimate(image, K)
             init_ms = {f"template_{k}": v for k, v in first.timing_ms.items() if k != "total"}
             if first.pose is None:
@@ -137,7 +122,7 @@ class CascadeEstimator(Estimator):
                                 for c in first.candidates])
         out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
                                 top_k=self.options.top_k, stages=self.options.stages,
-                                prior_pose=prior_n, box=box, depth_bias=self.depth_bias)
+                                prior_pose=prior_n)
         cands = out["candidates"]
         best = cands[0]
         det = out["detection"]
@@ -166,12 +151,19 @@ class OnnxCascadeEstimator(CascadeEstimator):
         with _lock:
             onnx_runners(str(model_dir()), None, False)
 
+    @classmethod
+    def prepared_key(cls) -> str:
+        """The feature network's sha256 (16 hex digits) from the model manifest: every kept
+        map comes from it ("none" when the manifest cannot be read)."""
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            doc = json.loads((model_dir() / "manifest.json").read_text())
+            return str(doc["files"]["features"]["sha256"])[:16]
+        return "none"
+
     def make_runners(self) -> StageRunners:
-        threads = self.options.extra.get("threads")
+        p = self.params
         with _lock:
-            return onnx_runners(str(model_dir()), threads, bool(
-                self.options.extra.get("spinning", False)),
-                bool(self.options.extra.get("arena", False)))
+            return onnx_runners(str(model_dir()), p.threads, p.spinning, p.arena)
 
     def rotations_deg(self) -> tuple[float, ...]:
         return self.runners.manifest.rotations_deg

@@ -35,6 +35,7 @@ import time
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from ..colour import backproject, colour_model
 from ..geometry import (
@@ -48,7 +49,7 @@ from ..geometry import (
     ray_crop,
 )
 from ..support import SupportSet
-from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
+from .base import Candidate, Estimator, EstimatorOptions, EstimatorParams, PoseEstimate, register
 
 _CELL = 8  # HOG cell size (pixels of the 64² working crop)
 _BINS = 9  # unsigned orientation bins
@@ -123,36 +124,43 @@ def projected_box(K: np.ndarray, pose_n: np.ndarray, corners_n: np.ndarray) -> n
     return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
 
 
+class NearestViewOptions(EstimatorParams):
+    """Options of `nearest-view` (defaults tuned on LM-O)."""
+
+    angles_deg: tuple[float, ...] = Field(
+        tuple(float(a) for a in range(-90, 91, 10)), min_length=1,
+        description="in-plane angles tried, degrees")
+    n_templates: int = Field(
+        32, ge=1, description="support crops used for detection (the first of an FPS order)")
+    scale_step: float = Field(0.25, gt=0, le=2, allow_inf_nan=False,
+                              description="log2 step between detection scales")
+    distance_range: float = Field(
+        1.4, ge=1, allow_inf_nan=False,
+        description="query distance prior: the support distances widened by this factor")
+    n_candidates: int = Field(5, ge=1, description="detections verified")
+    color_weight: float = Field(1.0, ge=0, allow_inf_nan=False,
+                                description="weight of the colour term in detection")
+    verify_weight: float = Field(
+        1.0, ge=0, allow_inf_nan=False,
+        description="similarity against detection score when choosing a candidate")
+    verify_scales: int = Field(2, ge=0, description="scale steps each side in verification")
+    desc_color: float = Field(1.0, ge=0, allow_inf_nan=False,
+                              description="weight of the colour layout in the descriptor")
+    desc_radius: float = Field(0.8, gt=0, le=1.5, allow_inf_nan=False,
+                               description="HOG disk radius, fraction of the crop")
+
+
 @register("nearest-view")
 class NearestViewEstimator(Estimator):
-    """Template detection + nearest support crop (with in-plane angle) -> initial pose.
+    """Template detection + nearest support crop (with in-plane angle) -> initial pose."""
 
-    `options.extra` keys (all optional, defaults tuned on LM-O): `angles_deg`
-    (in-plane angles tried, −90..90 step 10), `n_templates` (support crops used
-    for detection, 32, first of an FPS order), `scale_step` (log2 step between
-    detection scales, 0.25), `distance_range` (query distance prior: support
-    distances widened by this factor, 1.4), `n_candidates` (detections
-    verified, 5), `color_weight` (colour term in detection, 1.0), `verify_weight`
-    (similarity vs. detection score when choosing a candidate, 1.0),
-    `verify_scales` (scale steps each side in verification, 2), `desc_color`
-    (weight of the colour layout in the descriptor, 1.0), `desc_radius` (HOG
-    disk, fraction of the crop, 0.8).
-    """
+    Options = NearestViewOptions
 
     def __init__(self, support: SupportSet, options: EstimatorOptions | None = None) -> None:
         super().__init__(support, options)
         t0 = time.perf_counter()
-        ex = self.options.extra
-        self.angles = np.radians(np.asarray(ex.get("angles_deg", np.arange(-90, 91, 10)), float))
-        self.n_templates = int(ex.get("n_templates", 32))
-        self.scale_step = float(ex.get("scale_step", 0.25))
-        self.n_candidates = int(ex.get("n_candidates", 5))
-        self.color_weight = float(ex.get("color_weight", 1.0))
-        self.distance_range = float(ex.get("distance_range", 1.4))
-        self.verify_weight = float(ex.get("verify_weight", 1.0))
-        self.n_scale = int(ex.get("verify_scales", 2))
-        self.desc_color = float(ex.get("desc_color", 1.0))
-        self.cell_mask = _disk_cells(float(ex.get("desc_radius", 0.8)))
+        self.angles = np.radians(np.asarray(self.params.angles_deg, float))
+        self.cell_mask = _disk_cells(self.params.desc_radius)
         self.corners = extent_corners(support)
 
         frame = support.frame
@@ -181,7 +189,7 @@ class NearestViewEstimator(Estimator):
 
         # Detection templates: central HOG cells of the upright crops, FPS order.
         centers = camera_centers(poses_n)
-        k = min(self.n_templates, len(poses_n))
+        k = min(self.params.n_templates, len(poses_n))
         self.template_ids = farthest_point_sampling(centers, k, directions=True)
         lo = (_NCELLS - _TMPL_CELLS) // 2
         self.templates = []
@@ -204,13 +212,13 @@ class NearestViewEstimator(Estimator):
         m = (self.cell_mask * v)[..., None]
         d = ((cells - (cells * m).sum() / max(m.sum() * _BINS, 1.0)) * m).ravel()
         d = d / (np.linalg.norm(d) + 1e-6)
-        if self.desc_color > 0:
+        if self.params.desc_color > 0:
             n = _WORK // 4
             lr = cv2.resize(backproject(self.color_lr, small), (n, n), interpolation=cv2.INTER_AREA)
             vm = cv2.resize(valid, (n, n), interpolation=cv2.INTER_AREA) > 250
             c = ((lr - lr[vm].mean()) * vm).ravel() if vm.any() else np.zeros(n * n, np.float32)
             c = c / (np.linalg.norm(c) + 1e-6)
-            d = np.concatenate([d, np.sqrt(self.desc_color) * c])
+            d = np.concatenate([d, np.sqrt(self.params.desc_color) * c])
         return d / (np.linalg.norm(d) + 1e-9)
 
     # -- detection ----------------------------------------------------------------------------
@@ -218,7 +226,7 @@ class NearestViewEstimator(Estimator):
     def _scales(self, K: np.ndarray, shape) -> np.ndarray:
         """Candidate scales: object distance within the support distances' range, widened."""
         f = float(np.sqrt(K[0, 0] * K[1, 1]))
-        k = self.distance_range
+        k = self.params.distance_range
         lo = f * 2.0 / (k * self.distances.max() * CROP_FILL * CROP_SIZE)
         hi = f * 2.0 / (self.distances.min() / k * CROP_FILL * CROP_SIZE)
         # The sphere between ~32 px and twice the image's short side (close-ups overflow it).
@@ -226,8 +234,8 @@ class NearestViewEstimator(Estimator):
         hi = min(hi, 2.0 * min(shape[:2]) / (CROP_FILL * CROP_SIZE))
         if hi <= lo:
             hi = lo * 1.01
-        n = int(np.ceil(np.log2(hi / lo) / self.scale_step)) + 1
-        return lo * 2.0 ** (np.arange(n) * self.scale_step)
+        n = int(np.ceil(np.log2(hi / lo) / self.params.scale_step)) + 1
+        return lo * 2.0 ** (np.arange(n) * self.params.scale_step)
 
     def _detect(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray):
         """Top candidates [(score, centre_px, scale)] over all scales, spatially NMS'ed."""
@@ -263,7 +271,7 @@ class NearestViewEstimator(Estimator):
             for t in self.templates:
                 m = cv2.matchTemplate(cells, t, cv2.TM_CCORR) / wnorm
                 score = m if score is None else np.maximum(score, m)
-            if self.color_weight > 0:
+            if self.params.color_weight > 0:
                 # Centre-surround colour evidence, windows centred like the template window
                 # at (y, x) (cells y..y+5): inner 4x4 cells, outer 8x8 cells.
                 col = cv2.resize(lr_small, (cw, ch), interpolation=cv2.INTER_AREA)
@@ -272,11 +280,11 @@ class NearestViewEstimator(Estimator):
                 pad = cv2.copyMakeBorder(col, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
                 outer = cv2.matchTemplate(pad, np.ones((8, 8), np.float32), cv2.TM_CCORR) / 64
                 surround = (64 * outer - 16 * inner) / 48
-                score = score + self.color_weight * (inner - surround)
+                score = score + self.params.color_weight * (inner - surround)
             # Local maxima of this scale's map.
             peaks = (score >= cv2.dilate(score, np.ones((3, 3), np.uint8))).nonzero()
             vals = score[peaks]
-            for idx in np.argsort(-vals)[: self.n_candidates]:
+            for idx in np.argsort(-vals)[: self.params.n_candidates]:
                 y, x = peaks[0][idx], peaks[1][idx]
                 centre = np.array([(x + T / 2) * _CELL - px, (y + T / 2) * _CELL - py]) / r
                 found.append((float(vals[idx]), centre, float(s)))
@@ -287,7 +295,7 @@ class NearestViewEstimator(Estimator):
             if all(np.linalg.norm(cand[1] - k[1]) > 0.4 * max(diam, k[2] * CROP_FILL * CROP_SIZE)
                    for k in kept):
                 kept.append(cand)
-            if len(kept) >= self.n_candidates:
+            if len(kept) >= self.params.n_candidates:
                 break
         return kept
 
@@ -334,8 +342,9 @@ class NearestViewEstimator(Estimator):
         t = time.perf_counter()
         best = None
         for det_score, centre, scale in cands:
-            v, sims, c, s = self._local_search(image, K, centre, scale, 0.08, 0.15, self.n_scale)
-            v = self.verify_weight * v + det_score
+            v, sims, c, s = self._local_search(image, K, centre, scale, 0.08, 0.15,
+                                               self.params.verify_scales)
+            v = self.params.verify_weight * v + det_score
             if best is None or v > best[0]:
                 best = (v, sims, c, s, det_score)
         _, sims, centre, scale, det_score = best

@@ -29,9 +29,11 @@ between 16-32 supports), as published OnePose numbers on LM-O are.
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from ..geometry import (
     CROP_FILL,
@@ -45,8 +47,8 @@ from ..geometry import (
     ray_crop,
 )
 from ..support import SupportSet
-from .base import Candidate, Estimator, EstimatorOptions, PoseEstimate, register
-from .nearest_view import extent_corners, projected_box
+from .base import Candidate, Estimator, EstimatorOptions, EstimatorParams, PoseEstimate, register
+from .nearest_view import NearestViewEstimator, NearestViewOptions, extent_corners, projected_box
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -127,65 +129,83 @@ def _triangulate(Ps: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     return X[:, :3] / np.where(np.abs(X[:, 3:4]) < 1e-12, 1e-12, X[:, 3:4])
 
 
+class SiftPnPOptions(EstimatorParams):
+    """Options of `sift-pnp` (defaults tuned on LM-O)."""
+
+    neighbours: int = Field(10, ge=1, description="support views matched with each view")
+    max_pair_angle_deg: float = Field(70.0, gt=0, le=180, allow_inf_nan=False,
+                                      description="widest angle between matched views")
+    ratio: float = Field(0.9, gt=0, le=1, allow_inf_nan=False,
+                         description="ratio test between support views")
+    max_desc_dist: float = Field(0.7, gt=0, allow_inf_nan=False,
+                                 description="largest RootSIFT distance of a match")
+    query_ratio: float = Field(0.8, gt=0, le=1, allow_inf_nan=False,
+                               description="ratio test of query matches")
+    epipolar_px: float = Field(3.0, gt=0, allow_inf_nan=False,
+                               description="epipolar gate of support matches, pixels")
+    reproj_px: float = Field(4.0, gt=0, allow_inf_nan=False,
+                             description="triangulation reprojection gate, pixels")
+    ransac_px: float = Field(5.0, gt=0, allow_inf_nan=False,
+                             description="PnP RANSAC reprojection threshold, pixels")
+    min_inliers: int = Field(6, ge=4, description="fewest PnP inliers of an answer")
+    same_point: float = Field(0.05, gt=0, allow_inf_nan=False,
+                              description="3D points merged within this distance "
+                                          "(normalised units)")
+    mask_margin: float = Field(1.15, gt=0, allow_inf_nan=False,
+                               description="support features kept within this x the sphere")
+    ransac_iters: int = Field(3000, ge=1, description="PnP RANSAC iterations")
+    query_features: int = Field(0, ge=0, description="SIFT features per query; 0: all")
+    contrast: float = Field(0.02, gt=0, allow_inf_nan=False,
+                            description="SIFT contrast threshold")
+    crop_size: int = Field(320, ge=32, description="query crop about the detection, pixels")
+    crop_fill: float = Field(0.6, gt=0, le=1, allow_inf_nan=False,
+                             description="share of the query crop the object fills")
+    detector: Literal["nearest-view", "none"] = Field(
+        "nearest-view", description="2D detection first (nearest-view), or SIFT on the "
+                                    "whole query (none)")
+    detector_options: NearestViewOptions = Field(
+        default_factory=NearestViewOptions, description="options of the nearest-view detector")
+    support_crop: int = Field(
+        256, ge=0, description="support features on a look-at crop of this size; 0: native "
+                               "images")
+
+
 @register("sift-pnp")
 class SiftPnPEstimator(Estimator):
-    """Sparse SIFT model triangulated from the support views, PnP on the query.
+    """Sparse SIFT model triangulated from the support views, PnP on the query."""
 
-    `options.extra` keys (optional, defaults tuned on LM-O): `neighbours` (10),
-    `max_pair_angle_deg` (70), `ratio` (support matching, 0.9), `max_desc_dist`
-    (RootSIFT distance, 0.7), `epipolar_px` (3), `reproj_px` (triangulation
-    gate, 4), `query_ratio` (0.8), `same_point` (normalised units, 0.05),
-    `ransac_px` (5), `ransac_iters` (3000), `min_inliers` (6), `contrast`
-    (SIFT contrast threshold, 0.02), `mask_margin` (1.15 x sphere radius).
-    """
+    Options = SiftPnPOptions
 
     def __init__(self, support: SupportSet, options: EstimatorOptions | None = None) -> None:
         super().__init__(support, options)
         t0 = time.perf_counter()
-        ex = self.options.extra
-        self.neighbours = int(ex.get("neighbours", 10))
-        self.max_pair_angle = np.radians(float(ex.get("max_pair_angle_deg", 70.0)))
-        self.ratio = float(ex.get("ratio", 0.9))
-        self.max_desc_dist = float(ex.get("max_desc_dist", 0.7))
-        self.query_ratio = float(ex.get("query_ratio", 0.8))
-        self.epipolar_px = float(ex.get("epipolar_px", 3.0))
-        self.reproj_px = float(ex.get("reproj_px", 4.0))
-        self.ransac_px = float(ex.get("ransac_px", 5.0))
-        self.min_inliers = int(ex.get("min_inliers", 6))
-        self.same_point = float(ex.get("same_point", 0.05))
-        self.mask_margin = float(ex.get("mask_margin", 1.15))
-        self.ransac_iters = int(ex.get("ransac_iters", 3000))
-        self.sift = cv2.SIFT_create(nfeatures=int(ex.get("query_features", 0)),
-                                    contrastThreshold=float(ex.get("contrast", 0.02)))
+        p = self.params
+        self.max_pair_angle = np.radians(p.max_pair_angle_deg)
+        self.sift = cv2.SIFT_create(nfeatures=p.query_features, contrastThreshold=p.contrast)
         self.corners = extent_corners(support)
         # Optional 2D detection first (OnePose runs a detector too): SIFT then runs on an
         # upsampled look-at crop around the detected object instead of the full image.
-        self.crop_size = int(ex.get("crop_size", 320))
-        self.crop_fill = float(ex.get("crop_fill", 0.6))
         self.detector = None
-        if ex.get("detector", "nearest-view") == "nearest-view":
-            from .nearest_view import NearestViewEstimator
-
+        if p.detector == "nearest-view":
             self.detector = NearestViewEstimator(
-                support, EstimatorOptions(top_k=1, extra=dict(ex.get("detector_options", {}))))
+                support, EstimatorOptions(top_k=1, extra=p.detector_options))
 
         # Support features: on a look-at crop of the object sphere (`support_crop` px, which
         # upsamples small objects), triangulated in the crop cameras; 0 = native images.
-        self.support_crop = int(ex.get("support_crop", 256))
         self.poses_n, self.Ks = [], []
         self.kps: list[np.ndarray] = []
         self.descs: list[np.ndarray] = []
         for view, pose_n in zip(support.views, support.normalised_poses(), strict=True):
             gray = _gray(view.image)
             K = np.asarray(view.K, float)
-            if self.support_crop > 0 and float(np.linalg.norm(pose_n[:, 3])) > 1.0:
-                warp = object_crop(K, pose_n, size=self.support_crop,
-                                   fill=CROP_FILL / self.mask_margin)
+            if self.params.support_crop > 0 and float(np.linalg.norm(pose_n[:, 3])) > 1.0:
+                warp = object_crop(K, pose_n, size=self.params.support_crop,
+                                   fill=CROP_FILL / self.params.mask_margin)
                 crop = warp.warp(gray)
                 valid = cv2.erode(warp.warp(np.full(gray.shape, 255, np.uint8)),
                                   np.ones((5, 5), np.uint8))
                 mask = np.zeros_like(valid)
-                half = self.support_crop // 2
+                half = self.params.support_crop // 2
                 cv2.circle(mask, (half, half), int(CROP_FILL * half), 255, -1)
                 kp, desc = self.sift.detectAndCompute(crop, mask & valid)
                 kp = np.array([k.pt for k in kp], float).reshape(-1, 2)
@@ -213,7 +233,7 @@ class SiftPnPEstimator(Estimator):
         else:
             uv = project_points(K, pose_n, np.zeros((1, 3)))[0]
             f = float(np.sqrt(K[0, 0] * K[1, 1]))
-            r = f * self.mask_margin / np.sqrt(d * d - 1.0) * d / c[2]
+            r = f * self.params.mask_margin / np.sqrt(d * d - 1.0) * d / c[2]
             pad = 16  # SIFT needs some context around the disk
             x0, y0 = max(0, int(uv[0] - r) - pad), max(0, int(uv[1] - r) - pad)
             x1, y1 = min(w, int(uv[0] + r) + pad + 1), min(h, int(uv[1] + r) + pad + 1)
@@ -232,7 +252,7 @@ class SiftPnPEstimator(Estimator):
         ang = np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0))
         pairs = set()
         for i in range(len(dirs)):
-            order = [j for j in np.argsort(ang[i]) if j != i][: self.neighbours]
+            order = [j for j in np.argsort(ang[i]) if j != i][: self.params.neighbours]
             for j in order:
                 if ang[i, j] <= self.max_pair_angle:
                     pairs.add((min(i, j), max(i, j)))
@@ -248,8 +268,9 @@ class SiftPnPEstimator(Estimator):
             if len(self.kps[i]) == 0 or len(self.kps[j]) == 0:
                 continue
             F = fundamental_matrix(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
-            epi = _sampson_matrix(F, self.kps[i], self.kps[j]) < self.epipolar_px ** 2
-            m = _guided_matches(self.descs[i], self.descs[j], epi, self.ratio, self.max_desc_dist)
+            epi = _sampson_matrix(F, self.kps[i], self.kps[j]) < self.params.epipolar_px ** 2
+            m = _guided_matches(self.descs[i], self.descs[j], epi, self.params.ratio,
+                                self.params.max_desc_dist)
             for a, b in m:
                 ka, kb = int(offsets[i] + a), int(offsets[j] + b)
                 uf.union(ka, kb)
@@ -313,7 +334,7 @@ class SiftPnPEstimator(Estimator):
                 front = cam[:, 2] > 1e-6
                 err = np.full(len(vs), np.inf)
                 err[front] = np.linalg.norm(cam[front, :2] / cam[front, 2:3] - uv[front], axis=1)
-                keep = err < self.reproj_px
+                keep = err < self.params.reproj_px
                 if keep.all():
                     accepted = True
                     break
@@ -349,8 +370,8 @@ class SiftPnPEstimator(Estimator):
             # The second neighbour must be another physical point: the same point can be
             # stored several times (observations, split tracks), a few cm apart.
             second = next((m for m in ms[1:] if np.linalg.norm(
-                self.points[self.model_pid[m.trainIdx]] - x) > self.same_point), None)
-            if second is None or first.distance < self.query_ratio * second.distance:
+                self.points[self.model_pid[m.trainIdx]] - x) > self.params.same_point), None)
+            if second is None or first.distance < self.params.query_ratio * second.distance:
                 qi.append(first.queryIdx)
                 pi.append(pid)
         return np.asarray(qi, int), np.asarray(pi, int)
@@ -369,8 +390,8 @@ class SiftPnPEstimator(Estimator):
                 det_n = self.support.frame.normalise_pose(det.pose)
                 centre = project_points(K, det_n, np.zeros((1, 3)))[0]
                 diam_px = apparent_scale(K, det_n) * CROP_FILL * CROP_SIZE
-                warp = ray_crop(K, centre, diam_px / (self.crop_fill * self.crop_size),
-                                size=self.crop_size)
+                p = self.params
+                warp = ray_crop(K, centre, diam_px / (p.crop_fill * p.crop_size), size=p.crop_size)
 
         t = time.perf_counter()
         if warp is None:
@@ -404,13 +425,13 @@ class SiftPnPEstimator(Estimator):
         return PoseEstimate(pose, score, box, [Candidate(pose, score)], timing, [pose])
 
     def _pnp(self, X: np.ndarray, uv: np.ndarray, K: np.ndarray):
-        if len(X) < max(self.min_inliers, 4):
+        if len(X) < max(self.params.min_inliers, 4):
             return None, 0
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
             X.astype(np.float64), uv.astype(np.float64), K, None,
-            iterationsCount=self.ransac_iters, reprojectionError=self.ransac_px,
+            iterationsCount=self.params.ransac_iters, reprojectionError=self.params.ransac_px,
             confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
-        if not ok or inl is None or len(inl) < self.min_inliers:
+        if not ok or inl is None or len(inl) < self.params.min_inliers:
             return None, 0 if inl is None else len(inl)
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[inl].astype(np.float64), uv[inl].astype(np.float64),
@@ -422,8 +443,8 @@ class SiftPnPEstimator(Estimator):
         err = np.full(len(X), np.inf)
         front = cam[:, 2] > 1e-6
         err[front] = np.linalg.norm(project_points(K, pose, X[front]) - uv[front], axis=1)
-        inl2 = np.flatnonzero(err < self.ransac_px)
-        if len(inl2) >= self.min_inliers:
+        inl2 = np.flatnonzero(err < self.params.ransac_px)
+        if len(inl2) >= self.params.min_inliers:
             rvec, tvec = cv2.solvePnPRefineLM(X[inl2].astype(np.float64),
                                               uv[inl2].astype(np.float64), K, None, rvec, tvec)
             inl = inl2

@@ -187,18 +187,6 @@ def inplane_angle(R_query: np.ndarray, R_support: np.ndarray) -> float:
     return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
 
 
-def aligned_crop(K: np.ndarray, pose: np.ndarray, R_support: np.ndarray,
-                 size: int = CROP_SIZE) -> CropWarp:
-    """The look-at crop of a posed query turned in-plane to the support crop whose
-    object -> crop-camera rotation is `R_support`: if the pose is right and the two views
-    share a viewing direction, the crop shows the object as that support crop does (the
-    query crop looks like the support crop `.rotated(a)`, `inplane_angle`, so turn it by −a).
-    """
-    w = object_crop(K, pose, size=size)
-    a = inplane_angle(w.pose_to_crop(pose)[:, :3], R_support)
-    return w.rotated(-a)
-
-
 def sphere_box(K: np.ndarray, pose: np.ndarray, *, center=(0.0, 0.0, 0.0),
                diameter: float = 2.0) -> np.ndarray:
     """[x0, y0, x1, y1]: square box of the object sphere's apparent diameter about its centre.

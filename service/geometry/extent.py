@@ -1,11 +1,8 @@
 """The object's extent box in images: its corners, and photos greyed outside its projection.
 
-The refiner's depth reads the object's surroundings as well as the object (README model
-section, "It is the surroundings."): on LM-O the supports and queries share a cluttered
-scene, and a query read against supports with other surroundings moves the object away.
-Greying everything outside the projected extent box on both sides leaves the object alone
-in each crop (`CascadeConfig.grey_surroundings`; measured on LM-O below the photos end to
-end, README "Greying the surroundings at run time").
+Greying everything outside the projected extent box leaves the object alone in a crop;
+the synthetic training data (`model_export.synth.samples`) and the diagnostics use it to
+take the photos' surroundings out of what a network reads.
 """
 
 from __future__ import annotations

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import IO, TypeVar
+
+T = TypeVar("T")
 
 
 class StoreError(Exception):
@@ -75,6 +79,19 @@ class ObjectStore(ABC):
     @abstractmethod
     def delete(self, object_id: str) -> bool:
         """Remove an object; False when there was none."""
+
+    @abstractmethod
+    def save_prepared(self, object_id: str, version: str, key: str,
+                      write: Callable[[IO[bytes]], None]) -> None:
+        """Keep an estimator's per-object preparation of this object version: `write` fills
+        a binary file; `key` names what the data depends on besides the object (the
+        estimator's model).  Readers see no file or the whole new one; kept data goes with
+        the object on `delete`.  Raises OSError when it cannot be written."""
+
+    @abstractmethod
+    def load_prepared(self, object_id: str, version: str, key: str,
+                      read: Callable[[IO[bytes]], T]) -> T | None:
+        """`read` of the kept preparation (a binary file), or None when none is kept."""
 
     @abstractmethod
     def check_writable(self) -> None:

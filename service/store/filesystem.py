@@ -4,6 +4,7 @@ Layout under the store root::
 
     index.sqlite3            ids -> current version directory + metadata (WAL mode)
     objects/<id>@<version>/  manifest.json, support.json, object.json, images/0000.jpg ...
+    prepared/<id>@<version>-<key>.npz   an estimator's kept per-object preparation
     tmp/                     staging directories of uploads in progress
     locks/                   flock files: store.lock (maintenance vs writers), <id>.lock
 
@@ -29,9 +30,10 @@ import sqlite3
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import IO, TypeVar
 
 from .base import ObjectExists, ObjectNotFound, ObjectRecord, ObjectStore, StoredObject, StoreError
 
@@ -41,6 +43,8 @@ except ImportError:  # pragma: no cover - non-POSIX: in-process locks only
     fcntl = None
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
+KEY_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 _SCHEMA = """
@@ -91,7 +95,8 @@ class FilesystemStore(ObjectStore):
         self.objects_dir = self.root / "objects"
         self.tmp_dir = self.root / "tmp"
         self.locks_dir = self.root / "locks"
-        for d in (self.root, self.objects_dir, self.tmp_dir, self.locks_dir):
+        self.prepared_dir = self.root / "prepared"
+        for d in (self.root, self.objects_dir, self.tmp_dir, self.locks_dir, self.prepared_dir):
             d.mkdir(parents=True, exist_ok=True)
         self.db_path = self.root / "index.sqlite3"
         fresh_index = not self.db_path.exists()
@@ -321,7 +326,40 @@ class FilesystemStore(ObjectStore):
             with self._conn() as db:
                 db.execute("DELETE FROM objects WHERE id = ?", (object_id,))
             _remove(self.objects_dir / f"{object_id}@{rec.version}")
+            for p in self.prepared_dir.glob(f"{object_id}@*"):
+                _remove(p)
         return True
+
+    def _prepared_path(self, object_id: str, version: str, key: str) -> Path:
+        if not (ID_RE.match(object_id) and KEY_RE.match(str(version)) and KEY_RE.match(key)):
+            raise StoreError(f"invalid prepared-data name {object_id!r}@{version!r}-{key!r}")
+        return self.prepared_dir / f"{object_id}@{version}-{key}.npz"
+
+    def save_prepared(self, object_id: str, version: str, key: str,
+                      write: Callable[[IO[bytes]], None]) -> None:
+        path = self._prepared_path(object_id, version, key)
+        tmp = self.tmp_dir / f"prepared-{uuid.uuid4().hex}.npz"
+        with self._writer(object_id):  # not while the object is being replaced or deleted
+            try:
+                with open(tmp, "wb") as f:
+                    write(f)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)  # readers see the old file or the whole new one
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+
+    def load_prepared(self, object_id: str, version: str, key: str,
+                      read: Callable[[IO[bytes]], T]) -> T | None:
+        path = self._prepared_path(object_id, version, key)
+        with self._flock(f"{object_id}.lock", exclusive=False):
+            try:
+                f = open(path, "rb")  # noqa: SIM115 - closed below
+            except FileNotFoundError:
+                return None
+            with f:
+                return read(f)
 
     def check_writable(self) -> None:
         probe = self.tmp_dir / f".probe-{uuid.uuid4().hex}"

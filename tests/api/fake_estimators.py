@@ -8,7 +8,7 @@ for a flat image.  Also for tests:
 
 * a support set whose images are all flat is rejected (raises -> 422 at upload);
 * `options.stages = n` sleeps n * 0.25 s in `estimate` (to fill the work queue);
-* `options.extra["prior_pose"]` is returned as the pose (tracking pass-through);
+* `options.prior_pose` is returned as the pose (tracking pass-through);
 * a support set whose id starts with "slowbuild" sleeps 5 s while preparing (kill -9 test).
 """
 
@@ -40,7 +40,7 @@ class OracleEstimator(Estimator):
         t0 = time.perf_counter()
         if self.options.stages:
             time.sleep(0.25 * self.options.stages)
-        prior = self.options.extra.get("prior_pose")
+        prior = self.options.prior_pose
         i = self.index.get(_digest(image))
         if prior is not None:
             pose = np.asarray(prior, float)

@@ -60,10 +60,10 @@ def test_cascade_prepared_support_survives_restart(cascade_server, lmo_ape):
 
 
 def test_a_kept_preparation_for_other_settings_is_rebuilt_and_kept(cascade_server, lmo_ape):
-    """Restarted with `grey_surroundings` on, the server does not serve the kept
-    preparation (its refiner maps are the photos'): it rebuilds it (a "stale" build in the
-    metrics) and keeps the rebuilt one in its place, so the next restart reads it from
-    disk."""
+    """Restarted with other prepared rotations (`rotations_deg`, here the model's in the
+    reverse order), the server does not serve the kept preparation: it rebuilds it (a
+    "stale" build in the metrics) and keeps the rebuilt one in its place through the
+    store, so the next restart reads it."""
     import json
 
     from service.cascade import PreparedSupport
@@ -79,15 +79,17 @@ def test_a_kept_preparation_for_other_settings_is_rebuilt_and_kept(cascade_serve
     with cascade_server.client() as c:
         assert c.post("/objects", data=data, files=files).status_code == 201
         _pose(c, lmo_ape.object_id, lmo_ape.queries[0])
-    assert kept().grey_box_scale == 0.0
-    cascade_server.env["CAS6D_ESTIMATOR_OPTIONS"] = json.dumps({"grey_surroundings": True})
+    model = np.degrees(kept().rotations)
+    reverse = [float(a) for a in model[::-1]]
+    assert not np.allclose(model, reverse)
+    cascade_server.env["CAS6D_ESTIMATOR_OPTIONS"] = json.dumps({"rotations_deg": reverse})
     try:
         cascade_server.restart()
         with cascade_server.client() as c:
             check_pose_result(_pose(c, lmo_ape.object_id, lmo_ape.queries[0]))
             metrics = c.get("/metrics").text
         assert 'trigger="stale"' in metrics and 'trigger="disk"' not in metrics
-        assert kept().grey_box_scale == 1.1 and kept().refine_f8.size
+        np.testing.assert_allclose(np.degrees(kept().rotations), reverse, atol=1e-9)
         written = kept_path().stat().st_mtime_ns
         cascade_server.restart()
         with cascade_server.client() as c:

@@ -59,6 +59,38 @@ def test_roundtrip(tmp_path):
     s.close()
 
 
+def test_prepared_data_is_kept_per_version_and_key_and_goes_with_the_object(tmp_path):
+    """An estimator's kept preparation: written whole through a temporary file, read back by
+    (id, version, key) only, and removed when the object is deleted."""
+    from service.store import StoreError
+
+    s = FilesystemStore(tmp_path)
+    rec, _ = put(s, "ape")
+
+    def read(f):
+        return f.read()
+
+    assert s.load_prepared("ape", rec.version, "net1", read) is None
+    s.save_prepared("ape", rec.version, "net1", lambda f: f.write(b"maps-1"))
+    assert s.load_prepared("ape", rec.version, "net1", read) == b"maps-1"
+    assert s.load_prepared("ape", rec.version, "net2", read) is None  # another model's
+    s.save_prepared("ape", rec.version, "net1", lambda f: f.write(b"maps-2"))
+    assert s.load_prepared("ape", rec.version, "net1", read) == b"maps-2"
+
+    def fails(f):
+        f.write(b"half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        s.save_prepared("ape", rec.version, "net1", fails)
+    assert s.load_prepared("ape", rec.version, "net1", read) == b"maps-2"  # the old one whole
+    assert dirs(tmp_path, "tmp") == []
+    with pytest.raises(StoreError):
+        s.save_prepared("ape", rec.version, "../x", lambda f: None)
+    assert s.delete("ape")
+    assert dirs(tmp_path, "prepared") == []
+
+
 def test_survives_reopen_and_rebuilds_lost_index(tmp_path):
     s = FilesystemStore(tmp_path)
     put(s, "a")

@@ -1,7 +1,6 @@
 """`diagnose.translation_response`: the shipped refiner moves a true LM-O pose that was
 displaced in depth or sideways back towards the truth (hole puncher, 3 queries, 32 shots,
-onnxruntime sessions); `diagnose.photo_edit_response` on the same queries.  The full tables
-are in the README."""
+onnxruntime sessions); `diagnose.photo_edit_response` on the same queries."""
 
 from __future__ import annotations
 
@@ -172,34 +171,14 @@ def test_outside_box_grey_keeps_the_projected_extent_box():
     assert grey[0, 0] and grey[-1, -1] and grey.mean() > 0.5
 
 
-def test_grey_surroundings_reach_the_translation_table(runners, rows):
-    """`--grey-surroundings`: the same starts and stages, with the refiner reading crops
-    greyed outside the extent box (each start's own box in the query), so its moves
-    differ from the photos'."""
+def test_the_pipeline_settings_reach_the_translation_table(runners, rows):
+    """`cfg`: the same starts and stages under other refiner settings; with stage 1 turning
+    the pose only, stage 1 leaves every start's depth where it was."""
     from service.cascade import CascadeConfig
 
     out = translation_response(runners, str(LMO), [12], 32, 3,
-                               cfg=CascadeConfig(grey_surroundings=True))
+                               cfg=CascadeConfig(rotation_only_stages=(1,)))
     assert [(r["start"], r["stage"]) for r in out] == [(r["start"], r["stage"]) for r in rows]
+    assert all(r["median_depth_change_log2"] == 0.0 for r in out if r["stage"] == 1)
     assert max(abs(a["median_depth_change_log2"] - b["median_depth_change_log2"])
                for a, b in zip(out, rows, strict=True)) > 1e-3
-
-
-def test_support_drift_reads_the_support_photos_and_the_queries(runners):
-    """The support-drift table: per setting, a row of the support photos (each refined with
-    itself left out of the refiner's references) and one of the queries, whose drift with
-    every stage applied is the translation table's from the true pose; with stage 1 turning
-    the pose only, stage 1 leaves the depth as it was on both sides."""
-    from model_export.diagnose import support_drift
-
-    table = support_drift(runners, str(LMO), [12], 16, 3)
-    assert [(r["setting"], r["side"]) for r in table] == [
-        ("all stages", "supports (each left out)"), ("all stages", "queries"),
-        ("rotation_only_stages=[1]", "supports (each left out)"),
-        ("rotation_only_stages=[1]", "queries")]
-    assert table[0]["n"] == 16 and table[1]["n"] == 3
-    assert table[2]["median_depth_change_log2"][0] == 0.0
-    assert table[3]["median_depth_change_log2"][0] == 0.0
-    same = translation_response(runners, str(LMO), [12], 16, 3)
-    assert table[1]["median_depth_change_log2"] == pytest.approx(
-        [_row(same, "true", s)["median_depth_change_log2"] for s in (1, 2, 3)], abs=1e-5)

@@ -108,9 +108,8 @@ def test_pipeline_onnx_equals_torch_on_20_queries(backends, tasks):
 
 
 def test_best_of_k_ranking_modes(backends, tasks):
-    """rank="initial" keeps the selector's order; rank="confidence" sorts by the refiner's
-    confidence; rank="consensus" (the default) by the agreement of the refined rotations;
-    the same refined candidates every way."""
+    """rank="initial" keeps the selector's order; rank="consensus" (the default) orders by
+    the agreement of the refined rotations; the same refined candidates either way."""
     from service.cascade import CascadeConfig
     from service.cascade.ranking import consensus_order
     from service.support import read_image
@@ -120,16 +119,14 @@ def test_best_of_k_ranking_modes(backends, tasks):
     prep = prepare_support(task.support, onnx_r)
     image, K = read_image(task.queries[1].image_path), task.queries[1].K
     runs = {r: CascadePipeline(onnx_r, CascadeConfig(rank=r)).run(prep, image, K)["candidates"]
-            for r in ("initial", "confidence", "consensus")}
+            for r in ("initial", "consensus")}
     assert CascadeConfig().rank == "consensus"
     logits = [c.select_logit for c in runs["initial"]]
     assert logits == sorted(logits, reverse=True) and len(logits) == 3
-    conf = [c.confidence for c in runs["confidence"]]
-    assert conf == sorted(conf, reverse=True)
     order = consensus_order(np.stack([c.pose[:, :3] for c in runs["initial"]]), logits, 30.0)
     assert [c.view for c in runs["consensus"]] == [runs["initial"][i].view for i in order]
     key = lambda c: c.view  # noqa: E731
-    for other in ("confidence", "consensus"):
+    for other in ("consensus",):
         for a, b in zip(sorted(runs["initial"], key=key), sorted(runs[other], key=key),
                         strict=True):
             np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
