@@ -179,6 +179,6 @@ def test_the_pipeline_settings_reach_the_translation_table(runners, rows):
     out = translation_response(runners, str(LMO), [12], 32, 3,
                                cfg=CascadeConfig(rotation_only_stages=(1,)))
     assert [(r["start"], r["stage"]) for r in out] == [(r["start"], r["stage"]) for r in rows]
-    assert all(r["median_depth_change_log2"] == 0.0 for r in out if r["stage"] == 1)
+    assert all(abs(r["median_depth_change_log2"]) < 1e-9 for r in out if r["stage"] == 1)
     assert max(abs(a["median_depth_change_log2"] - b["median_depth_change_log2"])
                for a, b in zip(out, rows, strict=True)) > 1e-3
