@@ -117,8 +117,8 @@ class SynthConfig:
     crop_effects: EffectConfig = field(default_factory=EffectConfig.none)
     # refiner: > 0 greys the query crop outside the target's extent box (its vertices'
     # bounding box, scaled by this about its centre) projected at the starting pose, and
-    # each support crop outside it at its own pose, as `CascadeConfig.grey_surroundings`
-    # with `grey_box_scale` does at run time; 0: the crops as rendered
+    # each support crop outside it at its own pose (an experiment: the runtime reads the
+    # crops as photographed); 0: the crops as rendered
     refiner_grey_box: float = 0.0
     # share of object groups photographed in one static scene: 2-4 other objects fixed
     # around the target in its own frame (`scene.Surroundings`), seen by every support view
@@ -582,7 +582,7 @@ class RefinerGenerator(_Generator):
             poses.append(Pk)
             angles.append(a)
         query = cr.image
-        if cfg.refiner_grey_box > 0:  # the runtime's `grey_surroundings`, on both sides
+        if cfg.refiner_grey_box > 0:  # greyed on both sides
             box = grey_box(grp.target, cfg.refiner_grey_box)
             query = grey_outside(query, w.K, pose_init, box)
             imgs = [grey_outside(im, Kk, Pk, box) for im, Kk, Pk in zip(imgs, Ks, poses,
