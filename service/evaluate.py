@@ -3,6 +3,7 @@
     python -m service.evaluate bop --root DIR --scene 2 --objects 1,5,12 --shots 16,32 \
         --estimator NAME [--limit N] [--top-k K] [--json FILE] [--per-query FILE]
     python -m service.evaluate dtu --root DIR --shots 16 --estimator NAME [--limit N] [--json FILE]
+    python -m service.evaluate folder --root DIR --shots 16,32 --estimator NAME [--json FILE]
 
 For each object and shot count: build the support set, build the estimator (timed),
 run `estimate(image, K)` on every query and score it against the ground truth in the
@@ -319,11 +320,17 @@ def evaluate_bop_object(root, scene: int, obj_id: int, shots: int, estimator_nam
 
 
 def dtu_queries(scene, views) -> tuple[list[EvalQuery], EvalTarget]:
+    """Queries of a scene without a mesh (DTU, a capture folder): the extent box's corners
+    are the model points, the mask's box (the projected corners' without a mask) the
+    detection box."""
     corners = scene.corners()
-    queries = [EvalQuery(name=f"{v.index:06d}", image_path=v.image_path, K=v.K, pose_gt=v.pose,
-                         box_gt=v.mask_box(),
-                         box_gt_model=metrics.projected_box(v.K, v.pose, corners),
-                         meta={"image_id": v.index}) for v in views]
+    queries = []
+    for v in views:
+        box_model = metrics.projected_box(v.K, v.pose, corners)
+        box = v.mask_box() if v.mask_path is not None else box_model
+        queries.append(EvalQuery(name=f"{v.index:06d}", image_path=v.image_path, K=v.K,
+                                 pose_gt=v.pose, box_gt=box, box_gt_model=box_model,
+                                 meta={"image_id": v.index}))
     return queries, EvalTarget(corners, scene.diameter, False)
 
 
@@ -340,6 +347,24 @@ def evaluate_dtu(root, shots: int, estimator_name: str, limit: int | None = None
     queries, target = dtu_queries(scene, qviews)
     target.frame = support.frame
     keys = {"dataset": "dtu", "object": Path(root).name, "shots": int(shots),
+            "estimator": estimator_name}
+    return _run(estimator_name, support, queries, target, options, keys, progress, fail_fast,
+                f"{Path(root).name} {shots}-shot {estimator_name}")
+
+
+def evaluate_folder(root, shots: int, estimator_name: str, limit: int | None = None,
+                    options: EstimatorOptions | None = None, *, progress: bool = False,
+                    fail_fast: bool = False) -> tuple[dict, list[dict]]:
+    """A posed capture folder (`service.datasets.folder`): support = first `shots` of the
+    FPS order over viewing directions, queries = the rest."""
+    from .datasets import folder
+
+    capture = folder.load_capture(root)
+    sup, qviews = folder.split_support_queries(capture, shots, limit)
+    support = folder.build_support_set(capture, sup)
+    queries, target = dtu_queries(capture, qviews)
+    target.frame = support.frame
+    keys = {"dataset": "folder", "object": Path(root).name, "shots": int(shots),
             "estimator": estimator_name}
     return _run(estimator_name, support, queries, target, options, keys, progress, fail_fast,
                 f"{Path(root).name} {shots}-shot {estimator_name}")
@@ -481,6 +506,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="leave out the first N queries (e.g. those a setting was tuned on)")
     d = sub.add_parser("dtu", help="DTU MVS scan (cameras.json)")
     common(d, _SHARED / "dtu_scan24", "16")
+    f = sub.add_parser("folder", help="a posed capture in the support-folder format")
+    common(f, _SHARED / "captures" / "mold_gold_cape", "16,32")
     return p
 
 
@@ -512,8 +539,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         min_visib=args.min_visib, progress=progress, fail_fast=args.fail_fast,
                         skip=args.skip)
                 else:
-                    row, records = evaluate_dtu(args.root, shots, name, args.limit, options,
-                                                progress=progress, fail_fast=args.fail_fast)
+                    run = evaluate_dtu if args.dataset == "dtu" else evaluate_folder
+                    row, records = run(args.root, shots, name, args.limit, options,
+                                       progress=progress, fail_fast=args.fail_fast)
                 # this process's peak so far: one configuration per process gives its own
                 row["peak_rss_mb"] = peak_rss_mb()
                 rows.append(row)

@@ -1,0 +1,295 @@
+"""Poses from real-photo features and the support set's geometry (XFeat + triangulation + PnP).
+
+Prepare (per object): every support view is cut as a look-at crop of the object
+sphere (`crop_size` px, the sphere spanning `fill` of it), XFeat finds keypoints
+inside the sphere, and `features.sparse_model` matches nearby views under their
+known epipolar geometry and triangulates the tracks into a sparse model of
+the object (points inside the sphere only, so the scene around it is left out).
+
+Query:
+
+1. **Proposals**: object centres and sizes from the learned detector (its
+   heat-map peaks, the one the learned selector verifies first) and from
+   `nearest-view`'s template detection (its refined best and its raw peaks).
+2. **Hypotheses**: for each proposal, a ray crop at the supports' scale, XFeat,
+   matching to the model's descriptors, RANSAC PnP.  Each hypothesis is a
+   candidate.
+3. **Verification**: a candidate's score is the share of the model points it
+   should see (points observed by support views near its viewing direction)
+   whose dense XFeat descriptor in a crop cut at the candidate's pose agrees
+   with the point's descriptor.  Only the object's projected points are read,
+   never the photo around them.
+4. **Cascade**: the best candidates are refined in `len(stage_radii)` stages;
+   each stage re-cuts the crop at the current pose, matches keypoints only to
+   model points projecting within that stage's radius (halved per stage), and
+   re-solves PnP with a threshold a quarter of the radius.  A stage that finds
+   too few inliers keeps the pose it started from.
+5. **Best of K** by the verification score.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from ..features.sparse_model import (
+    SparseModel,
+    ViewFeatures,
+    build_sparse_model,
+    match_to_model,
+    pnp,
+    view_pairs,
+)
+from ..features.xfeat import XFeat, sample_map
+from ..geometry import CROP_FILL, CROP_SIZE, object_crop, project_points, ray_crop
+from ..support import SupportSet
+from .base import (
+    Candidate,
+    Estimator,
+    EstimatorOptions,
+    EstimatorParams,
+    PoseEstimate,
+    register,
+)
+from .cascade import OnnxCascadeEstimator
+from .nearest_view import NearestViewEstimator, extent_corners, projected_box
+
+
+class FeatureCascadeOptions(EstimatorParams):
+    crop_size: int = Field(320, ge=64, le=1024, description="look-at crop side, px (a "
+                                                              "multiple of 32)")
+    fill: float = Field(0.6, gt=0, le=1, description="share of the crop the object sphere "
+                                                      "spans (supports and queries)")
+    support_keypoints: int = Field(1024, ge=16, le=8192, description="XFeat keypoints per "
+                                                                      "support crop")
+    query_keypoints: int = Field(1024, ge=16, le=8192, description="XFeat keypoints per "
+                                                                    "query crop")
+    threshold: float = Field(0.02, gt=0, lt=1, description="XFeat keypoint heat threshold")
+    neighbours: int = Field(8, ge=1, le=64, description="support views each view is matched "
+                                                         "with")
+    min_pair_deg: float = Field(3.0, ge=0, le=90, description="smallest angle between two "
+                                                               "matched support views")
+    max_pair_deg: float = Field(45.0, gt=0, le=180, description="largest angle between two "
+                                                                 "matched support views")
+    ratio: float = Field(0.9, gt=0, le=1, description="ratio test between support views")
+    epipolar_px: float = Field(3.0, gt=0, description="Sampson distance gate of support "
+                                                       "matches, crop px")
+    reproj_px: float = Field(2.0, gt=0, description="triangulation reprojection gate, crop px")
+    box_margin: float = Field(0.05, ge=-1, le=1, description="model points are kept inside "
+                              "the extent box widened by this share of its size (< 0: "
+                              "inside the sphere only)")
+    min_views: int = Field(2, ge=2, le=64, description="observations a model point needs")
+    query_ratio: float = Field(0.95, gt=0, le=1, description="ratio test of query matches")
+    ransac_px: float = Field(6.0, gt=0, description="PnP RANSAC threshold, crop px")
+    ransac_iters: int = Field(2000, ge=10, le=100_000, description="PnP RANSAC iterations")
+    min_inliers: int = Field(8, ge=4, description="PnP inliers a pose needs")
+    proposals: int = Field(3, ge=0, le=16, description="raw template peaks tried besides the "
+                                                        "refined detection")
+    learned_peaks: int = Field(3, ge=0, le=16, description="learned detector peaks tried "
+                                                           "(0: the learned detector is off)")
+    top_k: int = Field(2, ge=1, le=16, description="hypotheses refined by the cascade")
+    stage_radii: tuple[float, ...] = Field((24.0, 12.0, 6.0), description="per cascade stage, "
+                                           "how far (crop px) a keypoint may lie from a model "
+                                           "point's projection to match it")
+    verify_views_deg: float = Field(35.0, gt=0, le=180, description="model points verified: "
+                                    "those seen by support views this close to the pose's "
+                                    "viewing direction")
+    verify_cos: float = Field(0.7, gt=-1, lt=1, description="descriptor cosine a verified "
+                                                             "point must reach")
+    threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
+    spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
+
+
+def _disk_mask(size: int, radius: float, valid: np.ndarray) -> np.ndarray:
+    mask = np.zeros((size, size), np.uint8)
+    cv2.circle(mask, (size // 2, size // 2), int(radius), 255, -1)
+    return mask & cv2.erode(valid, np.ones((5, 5), np.uint8))
+
+
+@register("feature-cascade")
+class FeatureCascadeEstimator(Estimator):
+    Options = FeatureCascadeOptions
+    params: FeatureCascadeOptions
+
+    def __init__(self, support: SupportSet, options: EstimatorOptions | None = None) -> None:
+        super().__init__(support, options)
+        t0 = time.perf_counter()
+        self.cfg = self.params
+        self.xfeat = XFeat(threads=self.cfg.threads, spinning=self.cfg.spinning)
+        self.detector = NearestViewEstimator(support, EstimatorOptions(top_k=1))
+        self.learned = None
+        if self.cfg.learned_peaks > 0:
+            self.learned = OnnxCascadeEstimator(support, EstimatorOptions(
+                extra={"threads": self.cfg.threads, "spinning": self.cfg.spinning,
+                       "detect_peaks": self.cfg.learned_peaks},
+                prepared=self.options.prepared))
+        self.corners = extent_corners(support)
+        self.frame = support.frame
+        poses_n = support.normalised_poses()
+        views = []
+        for view, pose_n in zip(support.views, poses_n, strict=True):
+            warp = self._crop_at(view.K, pose_n)
+            feats = self._features(view.image, warp, self.cfg.support_keypoints)
+            views.append(ViewFeatures(warp.K, warp.pose_to_crop(pose_n), feats.keypoints,
+                                      feats.descriptors))
+        pairs = view_pairs([v.pose for v in views], self.cfg.neighbours, self.cfg.max_pair_deg,
+                           self.cfg.min_pair_deg)
+        self.model: SparseModel = build_sparse_model(
+            views, pairs, ratio=self.cfg.ratio, epipolar_px=self.cfg.epipolar_px,
+            reproj_px=self.cfg.reproj_px, min_views=self.cfg.min_views, box=self._box())
+        dirs = np.array([-p[:, :3].T @ p[:, 3] for p in poses_n])
+        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        self.build_ms = (time.perf_counter() - t0) * 1000.0
+
+    def _box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The uploaded extent box in the normalised frame, widened by `box_margin` of its
+        size; None when only the sphere is known."""
+        if self.frame.corners is None or self.cfg.box_margin < 0:
+            return None
+        c = self.frame.normalise_points(self.frame.corners)
+        lo, hi = c.min(0), c.max(0)
+        pad = self.cfg.box_margin * (hi - lo)
+        return lo - pad, hi + pad
+
+    # -- crops and features -------------------------------------------------------------------
+
+    def _crop_at(self, K: np.ndarray, pose_n: np.ndarray):
+        return object_crop(K, pose_n, up=self.frame.up, size=self.cfg.crop_size,
+                           fill=self.cfg.fill)
+
+    def _features(self, image: np.ndarray, warp, top_k: int):
+        crop = warp.warp(image)
+        valid = warp.warp(np.full(image.shape[:2], 255, np.uint8))
+        s = self.cfg.crop_size
+        mask = _disk_mask(s, 0.5 * s * min(1.0, 1.15 * self.cfg.fill), valid)
+        return self.xfeat.extract(crop, top_k=top_k, threshold=self.cfg.threshold, mask=mask)
+
+    # -- hypotheses, verification, refinement -------------------------------------------------
+
+    def _solve(self, feats, warp, points: np.ndarray | None = None, pose_n=None,
+               radius: float | None = None, px: float | None = None):
+        """PnP from the crop's features matched to the model (to `points` only when given);
+        with `pose_n` and `radius`, only matches within `radius` crop px of the point's
+        projection under `pose_n` are kept."""
+        qi, pi = match_to_model(self.model, feats.descriptors, self.cfg.query_ratio, points)
+        if pose_n is not None and radius is not None and len(qi):
+            proj = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pi])
+            near = np.linalg.norm(proj - feats.keypoints[qi], axis=1) < radius
+            qi, pi = qi[near], pi[near]
+        pose_c, inl = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
+                          px=px or self.cfg.ransac_px, iters=self.cfg.ransac_iters,
+                          min_inliers=self.cfg.min_inliers)
+        if pose_c is None:
+            return None, len(inl)
+        return warp.pose_from_crop(pose_c), len(inl)
+
+    def _visible_points(self, pose_n: np.ndarray) -> np.ndarray:
+        d = -pose_n[:, :3].T @ pose_n[:, 3]
+        d = d / (np.linalg.norm(d) + 1e-12)
+        near = np.flatnonzero(self.view_dirs @ d >= np.cos(np.radians(self.cfg.verify_views_deg)))
+        if len(near) == 0:
+            near = np.array([int(np.argmax(self.view_dirs @ d))])
+        return np.unique(self.model.point_of[np.isin(self.model.view_of, near)])
+
+    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+               seen: tuple | None = None) -> float:
+        """Share of the model points the pose should see whose dense descriptor agrees with
+        theirs (cosine above `verify_cos`).  The descriptors are read in `seen` = (warp,
+        features) of a crop already cut near the pose, else in a crop cut at the pose."""
+        if pose_n[2, 3] <= 0 or len(self.model) == 0:
+            return 0.0
+        pts = self._visible_points(pose_n)
+        if len(pts) == 0:
+            return 0.0
+        if seen is None:
+            warp = self._crop_at(K, pose_n)
+            desc, _, _, scale = self.xfeat.dense(warp.warp(image))
+        else:
+            warp, feats = seen
+            desc, scale = feats.dense, feats.scale
+        uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
+        q = sample_map(desc, uv / scale)
+        cos = np.einsum("ij,ij->i", q, self.model.point_descriptors[pts])
+        return float(np.mean(cos > self.cfg.verify_cos))
+
+    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray
+               ) -> tuple[list[np.ndarray], tuple | None]:
+        """The pose after each cascade stage, and the last stage's (warp, features): the crop
+        re-cut at the current pose, its keypoints matched to the model points that pose sees,
+        matches kept within the stage's radius of their point's projection, PnP with a
+        quarter of it."""
+        out, seen = [], None
+        for r in self.cfg.stage_radii:
+            warp = self._crop_at(K, pose_n)
+            feats = self._features(image, warp, self.cfg.query_keypoints)
+            seen = (warp, feats)
+            if len(feats) and len(self.model):
+                new, _ = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
+                                     px=max(r / 4.0, 1.5))
+                if new is not None:
+                    pose_n = new
+            out.append(pose_n)
+        return out, seen
+
+    def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
+        """(centre px, sphere diameter px) of the object from the template detector."""
+        out = []
+        if self.learned is not None:
+            pipe, prep = self.learned.pipeline, self.learned.prepared
+            dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
+            if dets:
+                best, _ = pipe.verify(prep, image, K, dets)
+                for d in [best, *[d for d in dets if d is not best]]:
+                    out.append((d.center, d.scale * CROP_FILL * pipe.cfg.crop_size))
+        det = self.detector
+        found = det.locate(image, K)
+        if found is not None:
+            out.append((found[1], found[2] * CROP_FILL * CROP_SIZE))
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        for _, centre, scale in det._detect(image, gray, K)[: self.cfg.proposals]:
+            out.append((centre, scale * CROP_FILL * CROP_SIZE))
+        return out
+
+    def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
+        K = np.asarray(K, float)
+        image = np.asarray(image)
+        timing: dict[str, float] = {}
+        t = time.perf_counter()
+        props = self._proposals(image, K)
+        timing["detect"] = (time.perf_counter() - t) * 1000.0
+
+        t = time.perf_counter()
+        hyps = []
+        s = self.cfg.crop_size
+        for centre, diam in props:
+            warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)
+            feats = self._features(image, warp, self.cfg.query_keypoints)
+            pose_n, n_inl = self._solve(feats, warp)
+            if pose_n is not None:
+                hyps.append((self.verify(image, K, pose_n, (warp, feats)), n_inl, pose_n))
+        timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
+        if not hyps:
+            timing["total"] = sum(timing.values())
+            return PoseEstimate(None, 0.0, timing_ms=timing)
+
+        t = time.perf_counter()
+        hyps.sort(key=lambda h: -h[0])
+        cands = []
+        for score0, _, pose0 in hyps[: self.cfg.top_k]:
+            stages, seen = self.refine(image, K, pose0)
+            score = self.verify(image, K, stages[-1], seen)
+            if score < score0:
+                stages, score = [pose0] * len(stages), score0
+            cands.append((score, [pose0, *stages]))
+        cands.sort(key=lambda c: -c[0])
+        timing["refine"] = (time.perf_counter() - t) * 1000.0
+        timing["total"] = sum(timing.values())
+        score, stages = cands[0]
+        pose_n = stages[-1]
+        pose = self.frame.denormalise_pose(pose_n)
+        candidates = [Candidate(self.frame.denormalise_pose(c[1][-1]), c[0]) for c in cands]
+        return PoseEstimate(pose, score, projected_box(K, pose_n, self.corners), candidates,
+                            timing, [self.frame.denormalise_pose(p) for p in stages])
