@@ -334,6 +334,22 @@ def dtu_queries(scene, views) -> tuple[list[EvalQuery], EvalTarget]:
     return queries, EvalTarget(corners, scene.diameter, False)
 
 
+def _evaluate_scene(reader, dataset: str, root, shots: int, estimator_name: str,
+                    limit: int | None, options: EstimatorOptions | None, progress: bool,
+                    fail_fast: bool) -> tuple[dict, list[dict]]:
+    """A posed scene without a mesh read by `reader` (`datasets.dtu` or `datasets.folder`):
+    support = first `shots` of its FPS order, queries = the rest."""
+    scene = reader.load(root)
+    sup, qviews = reader.split_support_queries(scene, shots, limit)
+    support = reader.build_support_set(scene, sup)
+    queries, target = dtu_queries(scene, qviews)
+    target.frame = support.frame
+    keys = {"dataset": dataset, "object": Path(root).name, "shots": int(shots),
+            "estimator": estimator_name}
+    return _run(estimator_name, support, queries, target, options, keys, progress, fail_fast,
+                f"{Path(root).name} {shots}-shot {estimator_name}")
+
+
 def evaluate_dtu(root, shots: int, estimator_name: str, limit: int | None = None,
                  options: EstimatorOptions | None = None, *, progress: bool = False,
                  fail_fast: bool = False) -> tuple[dict, list[dict]]:
@@ -341,15 +357,8 @@ def evaluate_dtu(root, shots: int, estimator_name: str, limit: int | None = None
     are the extent box's 8 corners (no mesh), ADD uses the sphere diameter."""
     from .datasets import dtu
 
-    scene = dtu.load_scene(root)
-    sup, qviews = dtu.split_support_queries(scene, shots, limit)
-    support = dtu.build_support_set(scene, sup)
-    queries, target = dtu_queries(scene, qviews)
-    target.frame = support.frame
-    keys = {"dataset": "dtu", "object": Path(root).name, "shots": int(shots),
-            "estimator": estimator_name}
-    return _run(estimator_name, support, queries, target, options, keys, progress, fail_fast,
-                f"{Path(root).name} {shots}-shot {estimator_name}")
+    return _evaluate_scene(dtu, "dtu", root, shots, estimator_name, limit, options, progress,
+                           fail_fast)
 
 
 def evaluate_folder(root, shots: int, estimator_name: str, limit: int | None = None,
@@ -359,15 +368,8 @@ def evaluate_folder(root, shots: int, estimator_name: str, limit: int | None = N
     FPS order over viewing directions, queries = the rest."""
     from .datasets import folder
 
-    capture = folder.load_capture(root)
-    sup, qviews = folder.split_support_queries(capture, shots, limit)
-    support = folder.build_support_set(capture, sup)
-    queries, target = dtu_queries(capture, qviews)
-    target.frame = support.frame
-    keys = {"dataset": "folder", "object": Path(root).name, "shots": int(shots),
-            "estimator": estimator_name}
-    return _run(estimator_name, support, queries, target, options, keys, progress, fail_fast,
-                f"{Path(root).name} {shots}-shot {estimator_name}")
+    return _evaluate_scene(folder, "folder", root, shots, estimator_name, limit, options,
+                           progress, fail_fast)
 
 
 # -- output ----------------------------------------------------------------------------------

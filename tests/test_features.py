@@ -12,6 +12,7 @@ from service.features.sparse_model import (
     build_sparse_model,
     guided_matches,
     match_to_model,
+    mnn_pair_matcher,
     pnp,
     triangulate,
     view_pairs,
@@ -86,7 +87,8 @@ def test_sparse_model_round_trip_and_pnp():
     X, desc, views = _scene()
     pairs = view_pairs([v.pose for v in views], neighbours=3, max_angle_deg=45)
     assert pairs and all(i < j for i, j in pairs)
-    model = build_sparse_model(views, pairs, ratio=0.95, reproj_px=2.0, min_views=3)
+    model = build_sparse_model(views, pairs, match_pair=mnn_pair_matcher(0.95, 1.0),
+                               reproj_px=2.0, min_views=3)
     assert len(model) >= 0.9 * len(X)
     # every point lies where one of the true points is (within the keypoint noise)
     d = np.linalg.norm(model.points[:, None] - X[None], axis=2).min(1)
@@ -114,7 +116,7 @@ def test_sparse_model_round_trip_and_pnp():
 
 def test_match_to_model_restricted_to_points():
     X, desc, views = _scene(40, 4)
-    model = build_sparse_model(views, view_pairs([v.pose for v in views], 3, 45), ratio=0.95)
+    model = build_sparse_model(views, view_pairs([v.pose for v in views], 3, 45))
     keep = np.arange(0, len(model), 2)
     qi, pi = match_to_model(model, model.point_descriptors, 0.9, points=keep)
     assert len(pi) and set(pi.tolist()) <= set(keep.tolist())

@@ -23,7 +23,7 @@ from service.estimators import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILTIN = ("cascade", "nearest-view", "sift-pnp")
+BUILTIN = ("cascade", "feature-cascade", "nearest-view", "sift-pnp")
 
 
 @pytest.mark.parametrize("name", BUILTIN)

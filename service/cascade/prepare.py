@@ -88,19 +88,27 @@ class PreparedSupport:
         corners = self.box_n * (self.diameter / 2) + self.center if len(self.box_n) else None
         return ObjectFrame(self.center, float(self.diameter), self.up, corners)
 
-    def save(self, path: str | Path) -> None:
+    def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
-        np.savez(path, format_version=FORMAT_VERSION, **arrays)
+        return {"format_version": np.asarray(FORMAT_VERSION), **arrays}
+
+    @staticmethod
+    def from_arrays(z) -> PreparedSupport:
+        """From `to_arrays`' mapping (or an open npz); ValueError for another format."""
+        if int(z["format_version"]) != FORMAT_VERSION:
+            raise ValueError(f"prepared support format {int(z['format_version'])} is not "
+                             f"{FORMAT_VERSION}; prepare the object again")
+        data = {f.name: np.asarray(z[f.name]) for f in fields(PreparedSupport)}
+        data["diameter"] = float(data["diameter"])
+        return PreparedSupport(**data)
+
+    def save(self, path: str | Path) -> None:
+        np.savez(path, **self.to_arrays())
 
     @staticmethod
     def load(path: str | Path) -> PreparedSupport:
         with np.load(path) as z:
-            if int(z["format_version"]) != FORMAT_VERSION:
-                raise ValueError(f"prepared support format {int(z['format_version'])} is not "
-                                 f"{FORMAT_VERSION}; prepare the object again")
-            data = {f.name: z[f.name] for f in fields(PreparedSupport)}
-        data["diameter"] = float(data["diameter"])
-        return PreparedSupport(**data)
+            return PreparedSupport.from_arrays(z)
 
 
 def wide_size(crop_size: int) -> int:

@@ -86,6 +86,9 @@ def load_scene(root: str | Path) -> DtuScene:
     return DtuScene(root, views, S[:3, 3].copy(), float(S[0, 0]))
 
 
+load = load_scene  # the scene readers' common name (`evaluate._evaluate_scene`)
+
+
 def split_support_queries(scene: DtuScene, shots: int, limit: int | None = None
                           ) -> tuple[list[DtuView], list[DtuView]]:
     """Support = first `shots` of the FPS order over camera centres (relative to the sphere

@@ -38,7 +38,7 @@ class Capture:
         return self.frame.corners
 
 
-def load_capture(root: str | Path) -> Capture:
+def load(root: str | Path) -> Capture:
     root = Path(root)
     manifest = Manifest.model_validate_json((root / "manifest.json").read_text())
     views = []

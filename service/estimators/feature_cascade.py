@@ -25,26 +25,43 @@ Query:
    re-solves PnP with a threshold a quarter of the radius.  A stage that finds
    too few inliers keeps the pose it started from.
 5. **Best of K** by the verification score.
+
+A query's `prior_pose` (one or more poses) replaces steps 1-2: the given poses are the
+hypotheses.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import time
+from dataclasses import dataclass
+from typing import IO
 
 import cv2
 import numpy as np
 from pydantic import Field
 
+from ..cascade.prepare import PreparedSupport
 from ..features.sparse_model import (
     SparseModel,
     ViewFeatures,
     build_sparse_model,
     match_to_model,
+    mnn_pair_matcher,
     pnp,
     view_pairs,
 )
-from ..features.xfeat import XFeat, sample_map
-from ..geometry import CROP_FILL, CROP_SIZE, object_crop, project_points, ray_crop
+from ..features.xfeat import MANIFEST_NAME, MODELS, XFeat, sample_map, sample_map_grad
+from ..geometry import (
+    CROP_FILL,
+    CROP_SIZE,
+    axis_angle_to_matrix,
+    make_pose,
+    object_crop,
+    project_points,
+    ray_crop,
+)
 from ..support import SupportSet
 from .base import (
     Candidate,
@@ -61,7 +78,7 @@ from .nearest_view import NearestViewEstimator, extent_corners, projected_box
 class FeatureCascadeOptions(EstimatorParams):
     crop_size: int = Field(320, ge=64, le=1024, description="look-at crop side, px (a "
                                                               "multiple of 32)")
-    fill: float = Field(0.6, gt=0, le=1, description="share of the crop the object sphere "
+    fill: float = Field(0.8, gt=0, le=1, description="share of the crop the object sphere "
                                                       "spans (supports and queries)")
     support_keypoints: int = Field(1024, ge=16, le=8192, description="XFeat keypoints per "
                                                                       "support crop")
@@ -85,6 +102,9 @@ class FeatureCascadeOptions(EstimatorParams):
     query_ratio: float = Field(0.95, gt=0, le=1, description="ratio test of query matches")
     ransac_px: float = Field(6.0, gt=0, description="PnP RANSAC threshold, crop px")
     ransac_iters: int = Field(2000, ge=10, le=100_000, description="PnP RANSAC iterations")
+    stage_ransac_iters: int = Field(300, ge=10, le=100_000, description="PnP RANSAC "
+                                    "iterations in the cascade stages (matches gated by "
+                                    "the stage radius are mostly inliers)")
     min_inliers: int = Field(8, ge=4, description="PnP inliers a pose needs")
     proposals: int = Field(3, ge=0, le=16, description="raw template peaks tried besides the "
                                                         "refined detection")
@@ -99,8 +119,51 @@ class FeatureCascadeOptions(EstimatorParams):
                                     "viewing direction")
     verify_cos: float = Field(0.7, gt=-1, lt=1, description="descriptor cosine a verified "
                                                              "point must reach")
+    featuremetric_iters: int = Field(30, ge=0, le=500, description="function evaluations of "
+                                     "the featuremetric alignment after the stages (0: off)")
+    featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
+                                       "featuremetric residuals (descriptor units)")
     threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
+
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class FeaturePrepared:
+    """What the feature cascade keeps per object: the sparse model, the learned detector's
+    prepared support, and the options the model was built with."""
+
+    model: SparseModel
+    learned: PreparedSupport | None
+    build: str  # JSON of the model-building options
+
+    def save(self, f) -> None:
+        arrays = {f"model.{k}": v for k, v in self.model.to_arrays().items()}
+        if self.learned is not None:
+            arrays.update({f"learned.{k}": v for k, v in self.learned.to_arrays().items()})
+        np.savez(f, format_version=FORMAT_VERSION, build=np.asarray(self.build), **arrays)
+
+    @staticmethod
+    def load(f) -> FeaturePrepared:
+        with np.load(f) as z:
+            if int(z["format_version"]) != FORMAT_VERSION:
+                raise ValueError(f"feature model format {int(z['format_version'])} is not "
+                                 f"{FORMAT_VERSION}; prepare the object again")
+            part = {k: {n.split(".", 1)[1]: z[n] for n in z.files if n.startswith(k + ".")}
+                    for k in ("model", "learned")}
+            return FeaturePrepared(SparseModel.from_arrays(part["model"]),
+                                   PreparedSupport.from_arrays(part["learned"])
+                                   if part["learned"] else None, str(z["build"]))
+
+
+def skew_batch(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
 
 
 def _disk_mask(size: int, radius: float, valid: np.ndarray) -> np.ndarray:
@@ -118,6 +181,9 @@ class FeatureCascadeEstimator(Estimator):
         super().__init__(support, options)
         t0 = time.perf_counter()
         self.cfg = self.params
+        kept = self.options.prepared
+        if not (isinstance(kept, FeaturePrepared) and kept.build == self._build_settings()):
+            kept = None
         self.xfeat = XFeat(threads=self.cfg.threads, spinning=self.cfg.spinning)
         self.detector = NearestViewEstimator(support, EstimatorOptions(top_k=1))
         self.learned = None
@@ -125,24 +191,62 @@ class FeatureCascadeEstimator(Estimator):
             self.learned = OnnxCascadeEstimator(support, EstimatorOptions(
                 extra={"threads": self.cfg.threads, "spinning": self.cfg.spinning,
                        "detect_peaks": self.cfg.learned_peaks},
-                prepared=self.options.prepared))
+                prepared=None if kept is None else kept.learned))
         self.corners = extent_corners(support)
         self.frame = support.frame
         poses_n = support.normalised_poses()
+        self.model: SparseModel = kept.model if kept is not None else self._build_model(poses_n)
+        dirs = np.array([-p[:, :3].T @ p[:, 3] for p in poses_n])
+        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        self.prepared = FeaturePrepared(self.model, None if self.learned is None
+                                        else self.learned.prepared, self._build_settings())
+        self.build_ms = (time.perf_counter() - t0) * 1000.0
+
+    _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
+                     "min_pair_deg", "max_pair_deg", "ratio", "epipolar_px", "reproj_px",
+                     "box_margin", "min_views")
+
+    def _build_settings(self) -> str:
+        """The options the sparse model depends on, as kept with it."""
+        return json.dumps({k: getattr(self.cfg, k) for k in self._BUILD_FIELDS},
+                          sort_keys=True)
+
+    def _build_model(self, poses_n: list[np.ndarray]) -> SparseModel:
         views = []
-        for view, pose_n in zip(support.views, poses_n, strict=True):
+        for view, pose_n in zip(self.support.views, poses_n, strict=True):
             warp = self._crop_at(view.K, pose_n)
             feats = self._features(view.image, warp, self.cfg.support_keypoints)
             views.append(ViewFeatures(warp.K, warp.pose_to_crop(pose_n), feats.keypoints,
                                       feats.descriptors))
         pairs = view_pairs([v.pose for v in views], self.cfg.neighbours, self.cfg.max_pair_deg,
                            self.cfg.min_pair_deg)
-        self.model: SparseModel = build_sparse_model(
-            views, pairs, ratio=self.cfg.ratio, epipolar_px=self.cfg.epipolar_px,
-            reproj_px=self.cfg.reproj_px, min_views=self.cfg.min_views, box=self._box())
-        dirs = np.array([-p[:, :3].T @ p[:, 3] for p in poses_n])
-        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-        self.build_ms = (time.perf_counter() - t0) * 1000.0
+        return build_sparse_model(
+            views, pairs, match_pair=mnn_pair_matcher(self.cfg.ratio, 1.0),
+            epipolar_px=self.cfg.epipolar_px, reproj_px=self.cfg.reproj_px,
+            min_views=self.cfg.min_views, box=self._box())
+
+    # -- the preparation kept by the store ----------------------------------------------------
+
+    @classmethod
+    def check_ready(cls) -> None:
+        """Load the bundled graphs; raises with the reason when they are unusable."""
+        XFeat()
+        OnnxCascadeEstimator.check_ready()
+
+    @classmethod
+    def prepared_key(cls) -> str:
+        """XFeat's and the learned feature stage's sha256 (12 hex digits each)."""
+        xfeat = "none"
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            xfeat = str(json.loads((MODELS / MANIFEST_NAME).read_text())["sha256"])[:12]
+        return f"{xfeat}-{OnnxCascadeEstimator.prepared_key()[:12]}"
+
+    def save_prepared(self, f: IO[bytes]) -> None:
+        self.prepared.save(f)
+
+    @classmethod
+    def load_prepared(cls, f: IO[bytes]) -> FeaturePrepared:
+        return FeaturePrepared.load(f)
 
     def _box(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The uploaded extent box in the normalised frame, widened by `box_margin` of its
@@ -156,8 +260,8 @@ class FeatureCascadeEstimator(Estimator):
 
     # -- crops and features -------------------------------------------------------------------
 
-    def _crop_at(self, K: np.ndarray, pose_n: np.ndarray):
-        return object_crop(K, pose_n, up=self.frame.up, size=self.cfg.crop_size,
+    def _crop_at(self, K: np.ndarray, pose_n: np.ndarray, size: int | None = None):
+        return object_crop(K, pose_n, up=self.frame.up, size=size or self.cfg.crop_size,
                            fill=self.cfg.fill)
 
     def _features(self, image: np.ndarray, warp, top_k: int):
@@ -170,7 +274,8 @@ class FeatureCascadeEstimator(Estimator):
     # -- hypotheses, verification, refinement -------------------------------------------------
 
     def _solve(self, feats, warp, points: np.ndarray | None = None, pose_n=None,
-               radius: float | None = None, px: float | None = None):
+               radius: float | None = None, px: float | None = None,
+               iters: int | None = None):
         """PnP from the crop's features matched to the model (to `points` only when given);
         with `pose_n` and `radius`, only matches within `radius` crop px of the point's
         projection under `pose_n` are kept."""
@@ -180,7 +285,7 @@ class FeatureCascadeEstimator(Estimator):
             near = np.linalg.norm(proj - feats.keypoints[qi], axis=1) < radius
             qi, pi = qi[near], pi[near]
         pose_c, inl = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
-                          px=px or self.cfg.ransac_px, iters=self.cfg.ransac_iters,
+                          px=px or self.cfg.ransac_px, iters=iters or self.cfg.ransac_iters,
                           min_inliers=self.cfg.min_inliers)
         if pose_c is None:
             return None, len(inl)
@@ -228,11 +333,68 @@ class FeatureCascadeEstimator(Estimator):
             seen = (warp, feats)
             if len(feats) and len(self.model):
                 new, _ = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
-                                     px=max(r / 4.0, 1.5))
+                                     px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
                 if new is not None:
                     pose_n = new
             out.append(pose_n)
+        if self.cfg.featuremetric_iters:
+            out.append(self.featuremetric(image, K, pose_n))
         return out, seen
+
+    def featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+                      size: int | None = None) -> np.ndarray:
+        """The pose that best aligns the model points' descriptors with the query's dense
+        XFeat map, in a crop cut at the pose (PixLoc-style): Levenberg-Marquardt on the
+        descriptor differences at the projected visible points, with a robust loss and the
+        analytic Jacobian, over a rotation and a translation of the crop camera."""
+        from scipy.optimize import least_squares
+
+        pts = self._visible_points(pose_n)
+        if len(pts) < 6:
+            return pose_n
+        warp = self._crop_at(K, pose_n, size)
+        desc, _, _, scale = self.xfeat.dense(warp.warp(image))
+        X, D = self.model.points[pts], self.model.point_descriptors[pts]
+        pose_c = warp.pose_to_crop(pose_n)
+        z = float(pose_c[2, 3])
+        f = np.array([warp.K[0, 0], warp.K[1, 1]]) / scale
+
+        def moved(x):
+            R = axis_angle_to_matrix(x[:3]) @ pose_c[:, :3]
+            # image-plane shift (in units of the distance) and log depth change
+            t = pose_c[:, 3] + z * np.array([x[3], x[4], np.exp(x[5]) - 1.0])
+            return make_pose(R, t)
+
+        def sampled(x):
+            pose = moved(x)
+            P = X @ pose[:, :3].T + pose[:, 3]
+            uv = project_points(warp.K, pose, X) / scale
+            return P, sample_map_grad(desc, uv)
+
+        def residual(x):
+            _, (val, _) = sampled(x)
+            return (val - D).ravel()
+
+        def jacobian(x):
+            P, (_, grad) = sampled(x)
+            inv_z = 1.0 / P[:, 2]
+            # d(u, v)/dP (N, 2, 3), in resized crop pixels
+            duv = np.zeros((len(P), 2, 3))
+            duv[:, 0, 0], duv[:, 1, 1] = f[0] * inv_z, f[1] * inv_z
+            duv[:, 0, 2] = -f[0] * P[:, 0] * inv_z ** 2
+            duv[:, 1, 2] = -f[1] * P[:, 1] * inv_z ** 2
+            # dP/dx (N, 3, 6): rotation about the camera centre, shift, log depth
+            RX = P - moved(x)[:, 3]
+            dP = np.zeros((len(P), 3, 6))
+            dP[:, :, :3] = -skew_batch(RX)
+            dP[:, 0, 3], dP[:, 1, 4], dP[:, 2, 5] = z, z, z * np.exp(x[5])
+            J = np.einsum("ncd,ndk,nkp->ncp", grad, duv, dP)  # (N, C, 6)
+            return J.reshape(-1, 6)
+
+        fit = least_squares(residual, np.zeros(6), jac=jacobian, loss="cauchy",
+                            f_scale=self.cfg.featuremetric_scale,
+                            max_nfev=self.cfg.featuremetric_iters)
+        return warp.pose_from_crop(moved(fit.x))
 
     def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
         """(centre px, sphere diameter px) of the object from the template detector."""
@@ -257,12 +419,19 @@ class FeatureCascadeEstimator(Estimator):
         K = np.asarray(K, float)
         image = np.asarray(image)
         timing: dict[str, float] = {}
+        hyps = []
         t = time.perf_counter()
-        props = self._proposals(image, K)
+        prior = self.options.prior_pose
+        if prior is not None:  # the caller's poses replace the proposals
+            props = []
+            for p in np.asarray(prior, float).reshape(-1, 3, 4):
+                pose_n = self.frame.normalise_pose(p)
+                hyps.append((self.verify(image, K, pose_n), 0, pose_n))
+        else:
+            props = self._proposals(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
 
         t = time.perf_counter()
-        hyps = []
         s = self.cfg.crop_size
         for centre, diam in props:
             warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)

@@ -35,6 +35,12 @@ import cv2
 import numpy as np
 from pydantic import Field
 
+from ..features.sparse_model import (
+    UnionFind,
+    guided_matches,
+    place_tracks,
+    sampson_matrix,
+)
 from ..geometry import (
     CROP_FILL,
     CROP_SIZE,
@@ -61,72 +67,6 @@ def _root_sift(desc: np.ndarray | None) -> np.ndarray:
     d = desc.astype(np.float32)
     d /= np.abs(d).sum(1, keepdims=True) + 1e-7
     return np.sqrt(d)
-
-
-def _sampson_matrix(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """(n1,n2) squared Sampson distances (pixels²) of every pair of points under F."""
-    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
-    h2 = np.concatenate([x2, np.ones((len(x2), 1))], 1)
-    Fx1 = (h1 @ F.T).astype(np.float32)  # (n1,3) epipolar lines in image 2
-    Ftx2 = (h2 @ F).astype(np.float32)  # (n2,3) epipolar lines in image 1
-    num = np.square(Fx1 @ h2.T.astype(np.float32))  # (n1,n2)
-    den = (Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2)[:, None] + (Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)[None]
-    return num / np.maximum(den, 1e-12)
-
-
-def _guided_matches(d1: np.ndarray, d2: np.ndarray, epi: np.ndarray, ratio: float,
-                    max_dist: float) -> np.ndarray:
-    """(M,2) mutual nearest neighbours among epipolar-consistent pairs, with a ratio test.
-
-    `epi` (n1,n2) is True where a pair satisfies the known epipolar geometry;
-    the ratio test compares the best to the second-best *consistent* candidate,
-    which keeps many more correct matches than an unconstrained ratio test.
-    """
-    if len(d1) == 0 or len(d2) == 0:
-        return np.zeros((0, 2), int)
-    # Squared distances of unit descriptors; monotone in the distance, so the tests below
-    # compare squares (ratio²).
-    dist = np.where(epi, 2.0 - 2.0 * (d1 @ d2.T), np.float32(np.inf))
-    j1 = np.argmin(dist, 1)
-    rows = np.arange(len(d1))
-    best = dist[rows, j1]
-    if dist.shape[1] > 1:
-        second = np.partition(dist, 1, axis=1)[:, 1]
-    else:
-        second = np.full(len(d1), np.inf, np.float32)
-    i_back = np.argmin(dist, 0)
-    ok = (np.isfinite(best) & (best < max_dist ** 2) & (best < ratio ** 2 * second)
-          & (i_back[j1] == rows))
-    return np.stack([rows[ok], j1[ok]], 1)
-
-
-class _UnionFind:
-    def __init__(self, n: int) -> None:
-        self.parent = np.arange(n)
-
-    def find(self, a: int) -> int:
-        p = self.parent
-        root = a
-        while p[root] != root:
-            root = p[root]
-        while p[a] != root:
-            p[a], a = root, p[a]
-        return root
-
-    def union(self, a: int, b: int) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[max(ra, rb)] = min(ra, rb)
-
-
-def _triangulate(Ps: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """Batched DLT: Ps (T,n,3,4) projection matrices, uvs (T,n,2) -> (T,3) points."""
-    rows = np.concatenate([uvs[..., 0:1] * Ps[..., 2, :] - Ps[..., 0, :],
-                           uvs[..., 1:2] * Ps[..., 2, :] - Ps[..., 1, :]], axis=1)  # (T,2n,4)
-    rows = rows / (np.linalg.norm(rows, axis=-1, keepdims=True) + 1e-12)
-    _, _, vt = np.linalg.svd(rows)
-    X = vt[:, -1, :]
-    return X[:, :3] / np.where(np.abs(X[:, 3:4]) < 1e-12, 1e-12, X[:, 3:4])
 
 
 class SiftPnPOptions(EstimatorParams):
@@ -261,15 +201,15 @@ class SiftPnPEstimator(Estimator):
     def _build_model(self) -> None:
         offsets = np.cumsum([0] + [len(k) for k in self.kps])
         n_total = int(offsets[-1])
-        uf = _UnionFind(max(n_total, 1))
+        uf = UnionFind(max(n_total, 1))
         edges: list[tuple[int, int]] = []
         Pm = [K @ P for K, P in zip(self.Ks, self.poses_n, strict=True)]
         for i, j in self._pairs():
             if len(self.kps[i]) == 0 or len(self.kps[j]) == 0:
                 continue
             F = fundamental_matrix(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
-            epi = _sampson_matrix(F, self.kps[i], self.kps[j]) < self.params.epipolar_px ** 2
-            m = _guided_matches(self.descs[i], self.descs[j], epi, self.params.ratio,
+            epi = sampson_matrix(F, self.kps[i], self.kps[j]) < self.params.epipolar_px ** 2
+            m = guided_matches(self.descs[i], self.descs[j], epi, self.params.ratio,
                                 self.params.max_desc_dist)
             for a, b in m:
                 ka, kb = int(offsets[i] + a), int(offsets[j] + b)
@@ -303,7 +243,8 @@ class SiftPnPEstimator(Estimator):
         for t in tracks_list:
             by_len.setdefault(len(t), []).append(t)
         for _, group in sorted(by_len.items()):
-            for members in self._filter_tracks(np.stack(group), view_of, all_uv, Pm, centres):
+            for members in place_tracks(np.stack(group), view_of, all_uv, np.asarray(Pm),
+                                        centres, self.params.reproj_px, 2, 2.0):
                 pid = len(points)
                 points.append(members[0])
                 for k in members[1]:
@@ -317,40 +258,6 @@ class SiftPnPEstimator(Estimator):
         if len(self.model_desc):
             self._matcher.add([self.model_desc])
             self._matcher.train()
-
-    def _filter_tracks(self, group: np.ndarray, view_of, all_uv, Pm, centres):
-        """Triangulate same-length tracks, gate by reprojection / sphere / baseline."""
-        out = []
-        Pm = np.asarray(Pm)
-        views = view_of[group]  # (T,n)
-        uvs = all_uv[group]  # (T,n,2)
-        X = _triangulate(Pm[views], uvs)
-        for t in range(len(group)):
-            members, vs, uv, x = group[t], views[t], uvs[t], X[t]
-            accepted = False
-            for _ in range(3):
-                P = Pm[vs]
-                cam = np.einsum("nij,j->ni", P[:, :, :3], x) + P[:, :, 3]
-                front = cam[:, 2] > 1e-6
-                err = np.full(len(vs), np.inf)
-                err[front] = np.linalg.norm(cam[front, :2] / cam[front, 2:3] - uv[front], axis=1)
-                keep = err < self.params.reproj_px
-                if keep.all():
-                    accepted = True
-                    break
-                if keep.sum() < 2:
-                    break
-                members, vs, uv = members[keep], vs[keep], uv[keep]
-                x = _triangulate(Pm[vs][None], uv[None])[0]
-            if not accepted or np.linalg.norm(x) > 1.0:
-                continue
-            rays = centres[vs] - x
-            rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-            cos = rays @ rays.T
-            if np.degrees(np.arccos(np.clip(cos.min(), -1, 1))) < 2.0:
-                continue
-            out.append((x, members))
-        return out
 
     # -- query --------------------------------------------------------------------------------
 

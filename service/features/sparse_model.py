@@ -2,10 +2,11 @@
 
 Build (per object, normalised frame, hloc-style plain steps):
 
-1. `guided_matches`: each pair of support views that see the object from
-   nearby directions is matched by mutual nearest neighbours with a ratio test
-   among the candidates that satisfy the pair's epipolar geometry, which the
-   known poses give exactly.
+1. Each pair of support views that see the object from nearby directions is
+   matched (a learned matcher, or `guided_matches`: mutual nearest neighbours
+   with a ratio test among the candidates that satisfy the pair's epipolar
+   geometry), and only matches consistent with that geometry, which the known
+   poses give exactly, are kept.
 2. Matches are chained into tracks (union-find); a track holding two keypoints
    of one view falls back to its pairwise matches.
 3. `triangulate` (linear DLT on the known projection matrices) places each
@@ -21,6 +22,7 @@ model descriptor, ratio against the best descriptor of another point) and
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -144,41 +146,51 @@ def view_pairs(poses: list[np.ndarray], neighbours: int, max_angle_deg: float,
     return sorted(pairs)
 
 
-def _tracks(views: list[ViewFeatures], pairs, ratio, max_dist, epipolar_px):
+PairMatcher = Callable[[ViewFeatures, ViewFeatures, np.ndarray], np.ndarray]
+
+
+def mnn_pair_matcher(ratio: float, max_dist: float) -> PairMatcher:
+    """Mutual nearest neighbours with a ratio test among the epipolar-consistent pairs."""
+
+    def match(a: ViewFeatures, b: ViewFeatures, epi: np.ndarray) -> np.ndarray:
+        return guided_matches(a.descriptors, b.descriptors, epi, ratio, max_dist)
+
+    return match
+
+
+def _tracks(views: list[ViewFeatures], pairs, match_pair: PairMatcher, epipolar_px):
+    """Tracks (keypoint ids) from the pairs' matches, joined greedily: two tracks are joined
+    only when they share no view, so a track holds at most one keypoint per view."""
     offsets = np.cumsum([0] + [len(v.keypoints) for v in views])
     n_total = int(offsets[-1])
+    view_of = np.repeat(np.arange(len(views)), np.diff(offsets))
     uf = UnionFind(max(n_total, 1))
-    edges: list[tuple[int, int]] = []
+    views_in = {k: {int(view_of[k])} for k in range(n_total)}  # per root
     for i, j in pairs:
         a, b = views[i], views[j]
         if len(a.keypoints) == 0 or len(b.keypoints) == 0:
             continue
         F = fundamental_matrix(a.K, a.pose, b.K, b.pose)
         epi = sampson_matrix(F, a.keypoints, b.keypoints) < epipolar_px ** 2
-        for p, q in guided_matches(a.descriptors, b.descriptors, epi, ratio, max_dist):
-            ka, kb = int(offsets[i] + p), int(offsets[j] + q)
-            uf.union(ka, kb)
-            edges.append((ka, kb))
-    view_of = np.repeat(np.arange(len(views)), np.diff(offsets))
-    roots = np.array([uf.find(int(k)) for k in range(n_total)], int)
+        m = match_pair(a, b, epi)
+        for p, q in m[epi[m[:, 0], m[:, 1]]] if len(m) else m:
+            ra, rb = uf.find(int(offsets[i] + p)), uf.find(int(offsets[j] + q))
+            if ra == rb or views_in[ra] & views_in[rb]:
+                continue
+            uf.union(ra, rb)
+            root = uf.find(ra)
+            views_in[root] = views_in.pop(ra if root == rb else rb) | views_in[root]
     members_of: dict[int, list[int]] = {}
-    for k, r in enumerate(roots):
-        members_of.setdefault(int(r), []).append(k)
-    tracks, conflicted = [], set()
-    for root, members in members_of.items():
-        if len(members) < 2:
-            continue
-        if len(set(view_of[members].tolist())) != len(members):
-            conflicted.add(root)  # two keypoints of one view: verify its matches one by one
-            continue
-        tracks.append(np.asarray(members))
-    tracks += [np.asarray(e) for e in edges if int(roots[e[0]]) in conflicted]
-    return tracks, view_of
+    for k in range(n_total):
+        members_of.setdefault(uf.find(k), []).append(k)
+    return [np.asarray(m) for m in members_of.values() if len(m) >= 2], view_of
 
 
-def _place(group, view_of, all_uv, Pm, centres, reproj_px, min_views, min_angle_deg, box):
-    """Triangulate same-length tracks; drop bad observations; gate by the object's sphere and
-    box and by the baseline."""
+def place_tracks(group, view_of, all_uv, Pm, centres, reproj_px, min_views, min_angle_deg,
+                 box=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(point, observation ids) of same-length tracks (T, n keypoint ids): each triangulated,
+    observations reprojecting worse than `reproj_px` dropped (three rounds), and kept with
+    `min_views` left, inside the unit sphere (and `box`), rays meeting at `min_angle_deg`."""
     out = []
     views = view_of[group]
     uvs = all_uv[group]
@@ -213,14 +225,17 @@ def _place(group, view_of, all_uv, Pm, centres, reproj_px, min_views, min_angle_
 
 
 def build_sparse_model(views: list[ViewFeatures], pairs: list[tuple[int, int]], *,
-                       ratio: float = 0.9, max_dist: float = 1.0, epipolar_px: float = 3.0,
+                       match_pair: PairMatcher | None = None, epipolar_px: float = 3.0,
                        reproj_px: float = 3.0, min_views: int = 2,
                        min_angle_deg: float = 2.0,
                        box: tuple[np.ndarray, np.ndarray] | None = None) -> SparseModel:
-    """The sparse model of `views` matched in `pairs`; `box` (lowest, highest corner) keeps
-    only points inside that axis-aligned box of the object frame."""
+    """The sparse model of `views` matched in `pairs` by `match_pair` (given the pair's
+    epipolar-consistency mask; mutual nearest neighbours by default), only matches within
+    `epipolar_px` of their epipolar lines kept; `box` (lowest, highest corner) keeps only
+    points inside that axis-aligned box of the object frame."""
     dim = views[0].descriptors.shape[1] if views else 64
-    tracks, view_of = _tracks(views, pairs, ratio, max_dist, epipolar_px)
+    tracks, view_of = _tracks(views, pairs, match_pair or mnn_pair_matcher(0.9, 1.0),
+                              epipolar_px)
     all_uv = np.concatenate([v.keypoints for v in views]) if views else np.zeros((0, 2))
     all_desc = np.concatenate([v.descriptors for v in views]) if views else np.zeros((0, dim))
     Pm = np.asarray([v.K @ v.pose for v in views])
@@ -230,7 +245,7 @@ def build_sparse_model(views: list[ViewFeatures], pairs: list[tuple[int, int]], 
         by_len.setdefault(len(t), []).append(t)
     points, obs, obs_pid = [], [], []
     for _, group in sorted(by_len.items()):
-        for x, members in _place(np.stack(group), view_of, all_uv, Pm, centres, reproj_px,
+        for x, members in place_tracks(np.stack(group), view_of, all_uv, Pm, centres, reproj_px,
                                  min_views, min_angle_deg, box):
             obs_pid += [len(points)] * len(members)
             obs += list(members)

@@ -42,13 +42,10 @@ class Features:
         return sample_map(self.dense, uv / self.scale)
 
 
-def sample_map(dense: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a (C, h, w) stride-8 map at resized-image pixels `uv`, renormalised;
-    zeros outside.  The grid convention is XFeat's (grid_sample, align_corners=False)."""
+def _bilinear(dense: np.ndarray, uv: np.ndarray):
+    """Corner values and weights of bilinear sampling of a (C, h, w) stride-8 map at
+    resized-image pixels `uv` (XFeat's grid: grid_sample, align_corners=False)."""
     c, h, w = dense.shape
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    if len(uv) == 0:
-        return np.zeros((0, c), np.float32)
     x = uv[:, 0] / STRIDE - 0.5 + 0.5 / STRIDE
     y = uv[:, 1] / STRIDE - 0.5 + 0.5 / STRIDE
     inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
@@ -58,11 +55,34 @@ def sample_map(dense: np.ndarray, uv: np.ndarray) -> np.ndarray:
     ax = np.clip(x - x0, 0, 1)[:, None]
     ay = np.clip(y - y0, 0, 1)[:, None]
     flat = dense.reshape(c, -1).T
-    out = ((1 - ay) * ((1 - ax) * flat[y0 * w + x0] + ax * flat[y0 * w + x1])
-           + ay * ((1 - ax) * flat[y1 * w + x0] + ax * flat[y1 * w + x1]))
+    corners = (flat[y0 * w + x0], flat[y0 * w + x1], flat[y1 * w + x0], flat[y1 * w + x1])
+    return corners, ax, ay, inside
+
+
+def sample_map(dense: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (C, h, w) stride-8 map at resized-image pixels `uv`, renormalised;
+    zeros outside."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if len(uv) == 0:
+        return np.zeros((0, dense.shape[0]), np.float32)
+    (f00, f01, f10, f11), ax, ay, inside = _bilinear(dense, uv)
+    out = (1 - ay) * ((1 - ax) * f00 + ax * f01) + ay * ((1 - ax) * f10 + ax * f11)
     out /= np.linalg.norm(out, axis=1, keepdims=True) + 1e-9
     out[~inside] = 0.0
     return out.astype(np.float32)
+
+
+def sample_map_grad(dense: np.ndarray, uv: np.ndarray):
+    """Bilinear samples (N, C) of the map at `uv` (not renormalised; zeros outside) and their
+    derivatives (N, C, 2) with respect to u and v (resized-image pixels)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    (f00, f01, f10, f11), ax, ay, inside = _bilinear(dense, uv)
+    val = (1 - ay) * ((1 - ax) * f00 + ax * f01) + ay * ((1 - ax) * f10 + ax * f11)
+    du = ((1 - ay) * (f01 - f00) + ay * (f11 - f10)) / STRIDE
+    dv = ((1 - ax) * (f10 - f00) + ax * (f11 - f01)) / STRIDE
+    grad = np.stack([du, dv], -1)
+    val[~inside], grad[~inside] = 0.0, 0.0
+    return val, grad
 
 
 def nms_keypoints(heat: np.ndarray, threshold: float, kernel: int = 5) -> np.ndarray:
