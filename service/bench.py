@@ -51,6 +51,8 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "shipped-spinning": ("shipped", 3, {"spinning": True}),
     "shipped-arena": ("shipped", 3, {"arena": True}),
     "paper-arena": ("paper", 3, {"arena": True}),
+    # the real-photo feature cascade (XFeat, sparse model, PnP stages, featuremetric)
+    "features": ("shipped", 3, {"estimator": "feature-cascade"}),
 }
 # "initialiser": an init="template" profile's nearest-view phases (its template_* timings)
 STAGES = ("initialiser", "detector", "box_search", "selector", "refiner", "total")
@@ -109,7 +111,9 @@ def child(args) -> None:
     os.environ["CAS6D_MODEL_DIR"] = args.model_dir
     support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
     _, k, opts = PROFILES[args.profiles]
-    row, _ = time_estimator("cascade", support, queries, k, {"threads": args.threads, **opts},
+    opts = dict(opts)
+    name = opts.pop("estimator", "cascade")
+    row, _ = time_estimator(name, support, queries, k, {"threads": args.threads, **opts},
                             args.warmup)
     row["peak_rss_mb"] = round(peak_rss_mb(), 1)
     row["torch_imported"] = "torch" in sys.modules

@@ -42,7 +42,7 @@ class Settings(BaseSettings):
     store_backend: str = Field("filesystem", description="only 'filesystem' today")
 
     # --- estimator ------------------------------------------------------------------------
-    estimator: str = Field("nearest-view", description="registered estimator name")
+    estimator: str = Field("feature-cascade", description="registered estimator name")
     estimator_modules: str = Field(
         "", description="comma-separated extra modules to import (they register estimators)")
     estimator_cache_size: int = Field(16, ge=1, le=10_000,

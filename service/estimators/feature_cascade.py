@@ -4,7 +4,7 @@ Prepare (per object): every support view is cut as a look-at crop of the object
 sphere (`crop_size` px, the sphere spanning `fill` of it), XFeat finds keypoints
 inside the sphere, and `features.sparse_model` matches nearby views under their
 known epipolar geometry and triangulates the tracks into a sparse model of
-the object (points inside the sphere only, so the scene around it is left out).
+the object (points inside the extent box only, so the scene around it is left out).
 
 Query:
 
@@ -23,7 +23,11 @@ Query:
    each stage re-cuts the crop at the current pose, matches keypoints only to
    model points projecting within that stage's radius (halved per stage), and
    re-solves PnP with a threshold a quarter of the radius.  A stage that finds
-   too few inliers keeps the pose it started from.
+   too few inliers keeps the pose it started from.  Then the featuremetric
+   alignment (one stage per `featuremetric_sizes` crop) moves the pose so that
+   XFeat's dense descriptors at the projected model points agree with the
+   points' own; it pins the depth down far better than the sparse matches.
+   The refined pose is kept only when its verification score is not lower.
 5. **Best of K** by the verification score.
 
 A query's `prior_pose` (one or more poses) replaces steps 1-2: the given poses are the
@@ -121,6 +125,8 @@ class FeatureCascadeOptions(EstimatorParams):
                                                              "point must reach")
     featuremetric_iters: int = Field(30, ge=0, le=500, description="function evaluations of "
                                      "the featuremetric alignment after the stages (0: off)")
+    featuremetric_sizes: tuple[int, ...] = Field((320,), description="crop side (px) of each "
+                                                 "featuremetric stage after the PnP stages")
     featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
                                        "featuremetric residuals (descriptor units)")
     threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
@@ -338,7 +344,9 @@ class FeatureCascadeEstimator(Estimator):
                     pose_n = new
             out.append(pose_n)
         if self.cfg.featuremetric_iters:
-            out.append(self.featuremetric(image, K, pose_n))
+            for size in self.cfg.featuremetric_sizes:
+                pose_n = self.featuremetric(image, K, pose_n, size)
+                out.append(pose_n)
         return out, seen
 
     def featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
