@@ -231,6 +231,12 @@ class Service:
             for i, v in enumerate(models):
                 name = v.get("name", f"model{i}") if isinstance(v, dict) else f"model{i}"
                 out[str(name)] = _version_of(v)
+        xfeat = model_dir() / "xfeat.json"  # the real-photo feature graph's own record
+        if xfeat.is_file():
+            try:
+                out["xfeat"] = _version_of(json.loads(xfeat.read_text()))
+            except (OSError, ValueError) as exc:
+                log.warning("unreadable %s: %s", xfeat, exc)
         top = doc.get("model_version", doc.get("version"))
         return out, None if top is None else str(top)
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from service.estimators import EstimatorOptions, build_estimator
+from service.features.xfeat import MODELS
 from service.geometry import rotation_angle
 from service.support import Manifest, decode_image, support_set_from_manifest
 
@@ -190,6 +191,8 @@ def test_ops_endpoints(real, ape_real, answers, estimator_name):
     v = real.get("/version").json()
     assert v["estimator"] == estimator_name and estimator_name in v["estimators_available"]
     assert v["version"]
+    xfeat = json.loads((MODELS / "xfeat.json").read_text())["sha256"]
+    assert v["models"]["xfeat"] == xfeat and "refiner_stage3" in v["models"]
     text = real.get("/metrics").text
     assert real.get("/metrics").headers["content-type"].startswith("text/plain")
     assert 'cas6d_http_requests_total{method="POST",route="/objects/{object_id}/pose",' \
