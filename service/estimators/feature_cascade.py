@@ -61,10 +61,15 @@ from ..geometry import (
     CROP_FILL,
     CROP_SIZE,
     axis_angle_to_matrix,
+    camera_center,
+    camera_centers,
+    crop_disk_mask,
     make_pose,
     object_crop,
+    project,
     project_points,
     ray_crop,
+    skew,
 )
 from ..support import SupportSet
 from .base import (
@@ -164,20 +169,6 @@ class FeaturePrepared:
                                    if part["learned"] else None, str(z["build"]))
 
 
-def skew_batch(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return out
-
-
-def _disk_mask(size: int, radius: float, valid: np.ndarray) -> np.ndarray:
-    mask = np.zeros((size, size), np.uint8)
-    cv2.circle(mask, (size // 2, size // 2), int(radius), 255, -1)
-    return mask & cv2.erode(valid, np.ones((5, 5), np.uint8))
-
-
 @register("feature-cascade")
 class FeatureCascadeEstimator(Estimator):
     Options = FeatureCascadeOptions
@@ -202,7 +193,7 @@ class FeatureCascadeEstimator(Estimator):
         self.frame = support.frame
         poses_n = support.normalised_poses()
         self.model: SparseModel = kept.model if kept is not None else self._build_model(poses_n)
-        dirs = np.array([-p[:, :3].T @ p[:, 3] for p in poses_n])
+        dirs = camera_centers(poses_n)
         self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         self.prepared = FeaturePrepared(self.model, None if self.learned is None
                                         else self.learned.prepared, self._build_settings())
@@ -271,18 +262,17 @@ class FeatureCascadeEstimator(Estimator):
                            fill=self.cfg.fill)
 
     def _features(self, image: np.ndarray, warp, top_k: int):
-        crop = warp.warp(image)
-        valid = warp.warp(np.full(image.shape[:2], 255, np.uint8))
-        s = self.cfg.crop_size
-        mask = _disk_mask(s, 0.5 * s * min(1.0, 1.15 * self.cfg.fill), valid)
-        return self.xfeat.extract(crop, top_k=top_k, threshold=self.cfg.threshold, mask=mask)
+        mask = crop_disk_mask(warp, image.shape, 0.5 * warp.size * min(1.0, 1.15 * self.cfg.fill))
+        return self.xfeat.extract(warp.warp(image), top_k=top_k, threshold=self.cfg.threshold,
+                                  mask=mask)
 
     # -- hypotheses, verification, refinement -------------------------------------------------
 
     def _solve(self, feats, warp, points: np.ndarray | None = None, pose_n=None,
                radius: float | None = None, px: float | None = None,
                iters: int | None = None):
-        """PnP from the crop's features matched to the model (to `points` only when given);
+        """The pose by PnP (None: too few inliers) from the crop's features matched to the model
+        (to `points` only when given);
         with `pose_n` and `radius`, only matches within `radius` crop px of the point's
         projection under `pose_n` are kept."""
         qi, pi = match_to_model(self.model, feats.descriptors, self.cfg.query_ratio, points)
@@ -290,15 +280,13 @@ class FeatureCascadeEstimator(Estimator):
             proj = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pi])
             near = np.linalg.norm(proj - feats.keypoints[qi], axis=1) < radius
             qi, pi = qi[near], pi[near]
-        pose_c, inl = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
-                          px=px or self.cfg.ransac_px, iters=iters or self.cfg.ransac_iters,
-                          min_inliers=self.cfg.min_inliers)
-        if pose_c is None:
-            return None, len(inl)
-        return warp.pose_from_crop(pose_c), len(inl)
+        pose_c, _ = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
+                        px=px or self.cfg.ransac_px, iters=iters or self.cfg.ransac_iters,
+                        min_inliers=self.cfg.min_inliers)
+        return None if pose_c is None else warp.pose_from_crop(pose_c)
 
     def _visible_points(self, pose_n: np.ndarray) -> np.ndarray:
-        d = -pose_n[:, :3].T @ pose_n[:, 3]
+        d = camera_center(pose_n)
         d = d / (np.linalg.norm(d) + 1e-12)
         near = np.flatnonzero(self.view_dirs @ d >= np.cos(np.radians(self.cfg.verify_views_deg)))
         if len(near) == 0:
@@ -338,7 +326,7 @@ class FeatureCascadeEstimator(Estimator):
             feats = self._features(image, warp, self.cfg.query_keypoints)
             seen = (warp, feats)
             if len(feats) and len(self.model):
-                new, _ = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
+                new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
                                      px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
                 if new is not None:
                     pose_n = new
@@ -376,15 +364,13 @@ class FeatureCascadeEstimator(Estimator):
         def sampled(x):
             pose = moved(x)
             P = X @ pose[:, :3].T + pose[:, 3]
-            uv = project_points(warp.K, pose, X) / scale
-            return P, sample_map_grad(desc, uv)
+            return pose, P, *sample_map_grad(desc, project(warp.K, P) / scale)
 
         def residual(x):
-            _, (val, _) = sampled(x)
-            return (val - D).ravel()
+            return (sampled(x)[2] - D).ravel()
 
         def jacobian(x):
-            P, (_, grad) = sampled(x)
+            pose, P, _, grad = sampled(x)
             inv_z = 1.0 / P[:, 2]
             # d(u, v)/dP (N, 2, 3), in resized crop pixels
             duv = np.zeros((len(P), 2, 3))
@@ -392,9 +378,8 @@ class FeatureCascadeEstimator(Estimator):
             duv[:, 0, 2] = -f[0] * P[:, 0] * inv_z ** 2
             duv[:, 1, 2] = -f[1] * P[:, 1] * inv_z ** 2
             # dP/dx (N, 3, 6): rotation about the camera centre, shift, log depth
-            RX = P - moved(x)[:, 3]
             dP = np.zeros((len(P), 3, 6))
-            dP[:, :, :3] = -skew_batch(RX)
+            dP[:, :, :3] = -skew(P - pose[:, 3])
             dP[:, 0, 3], dP[:, 1, 4], dP[:, 2, 5] = z, z, z * np.exp(x[5])
             J = np.einsum("ncd,ndk,nkp->ncp", grad, duv, dP)  # (N, C, 6)
             return J.reshape(-1, 6)
@@ -405,7 +390,8 @@ class FeatureCascadeEstimator(Estimator):
         return warp.pose_from_crop(moved(fit.x))
 
     def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
-        """(centre px, sphere diameter px) of the object from the template detector."""
+        """(centre px, sphere diameter px) of the object from the learned detector's peaks
+        (the one its selector verifies first) and the template detector."""
         out = []
         if self.learned is not None:
             pipe, prep = self.learned.pipeline, self.learned.prepared
@@ -434,7 +420,7 @@ class FeatureCascadeEstimator(Estimator):
             props = []
             for p in np.asarray(prior, float).reshape(-1, 3, 4):
                 pose_n = self.frame.normalise_pose(p)
-                hyps.append((self.verify(image, K, pose_n), 0, pose_n))
+                hyps.append((self.verify(image, K, pose_n), pose_n))
         else:
             props = self._proposals(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
@@ -444,9 +430,9 @@ class FeatureCascadeEstimator(Estimator):
         for centre, diam in props:
             warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)
             feats = self._features(image, warp, self.cfg.query_keypoints)
-            pose_n, n_inl = self._solve(feats, warp)
+            pose_n = self._solve(feats, warp)
             if pose_n is not None:
-                hyps.append((self.verify(image, K, pose_n, (warp, feats)), n_inl, pose_n))
+                hyps.append((self.verify(image, K, pose_n, (warp, feats)), pose_n))
         timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
         if not hyps:
             timing["total"] = sum(timing.values())
@@ -455,7 +441,7 @@ class FeatureCascadeEstimator(Estimator):
         t = time.perf_counter()
         hyps.sort(key=lambda h: -h[0])
         cands = []
-        for score0, _, pose0 in hyps[: self.cfg.top_k]:
+        for score0, pose0 in hyps[: self.cfg.top_k]:
             stages, seen = self.refine(image, K, pose0)
             score = self.verify(image, K, stages[-1], seen)
             if score < score0:

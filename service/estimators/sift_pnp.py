@@ -39,15 +39,17 @@ from ..features.sparse_model import (
     UnionFind,
     guided_matches,
     place_tracks,
+    pnp,
     sampson_matrix,
+    view_pairs,
 )
 from ..geometry import (
     CROP_FILL,
     CROP_SIZE,
     apparent_scale,
     camera_centers,
+    crop_disk_mask,
     fundamental_matrix,
-    make_pose,
     object_crop,
     project_points,
     ray_crop,
@@ -120,7 +122,6 @@ class SiftPnPEstimator(Estimator):
         super().__init__(support, options)
         t0 = time.perf_counter()
         p = self.params
-        self.max_pair_angle = np.radians(p.max_pair_angle_deg)
         self.sift = cv2.SIFT_create(nfeatures=p.query_features, contrastThreshold=p.contrast)
         self.corners = extent_corners(support)
         # Optional 2D detection first (OnePose runs a detector too): SIFT then runs on an
@@ -142,12 +143,9 @@ class SiftPnPEstimator(Estimator):
                 warp = object_crop(K, pose_n, size=self.params.support_crop,
                                    fill=CROP_FILL / self.params.mask_margin)
                 crop = warp.warp(gray)
-                valid = cv2.erode(warp.warp(np.full(gray.shape, 255, np.uint8)),
-                                  np.ones((5, 5), np.uint8))
-                mask = np.zeros_like(valid)
-                half = self.params.support_crop // 2
-                cv2.circle(mask, (half, half), int(CROP_FILL * half), 255, -1)
-                kp, desc = self.sift.detectAndCompute(crop, mask & valid)
+                mask = crop_disk_mask(warp, gray.shape,
+                                      CROP_FILL * (self.params.support_crop // 2))
+                kp, desc = self.sift.detectAndCompute(crop, mask)
                 kp = np.array([k.pt for k in kp], float).reshape(-1, 2)
                 desc = _root_sift(desc)
                 K, pose_n = warp.K, warp.pose_to_crop(pose_n)
@@ -186,25 +184,14 @@ class SiftPnPEstimator(Estimator):
         pts = np.array([k.pt for k in kp], float).reshape(-1, 2) + np.array([x0, y0], float)
         return pts, _root_sift(desc)
 
-    def _pairs(self) -> list[tuple[int, int]]:
-        dirs = camera_centers(self.poses_n)
-        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-        ang = np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0))
-        pairs = set()
-        for i in range(len(dirs)):
-            order = [j for j in np.argsort(ang[i]) if j != i][: self.params.neighbours]
-            for j in order:
-                if ang[i, j] <= self.max_pair_angle:
-                    pairs.add((min(i, j), max(i, j)))
-        return sorted(pairs)
-
     def _build_model(self) -> None:
         offsets = np.cumsum([0] + [len(k) for k in self.kps])
         n_total = int(offsets[-1])
         uf = UnionFind(max(n_total, 1))
         edges: list[tuple[int, int]] = []
         Pm = [K @ P for K, P in zip(self.Ks, self.poses_n, strict=True)]
-        for i, j in self._pairs():
+        for i, j in view_pairs(self.poses_n, self.params.neighbours,
+                               self.params.max_pair_angle_deg):
             if len(self.kps[i]) == 0 or len(self.kps[j]) == 0:
                 continue
             F = fundamental_matrix(self.Ks[i], self.poses_n[i], self.Ks[j], self.poses_n[j])
@@ -332,31 +319,6 @@ class SiftPnPEstimator(Estimator):
         return PoseEstimate(pose, score, box, [Candidate(pose, score)], timing, [pose])
 
     def _pnp(self, X: np.ndarray, uv: np.ndarray, K: np.ndarray):
-        if len(X) < max(self.params.min_inliers, 4):
-            return None, 0
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X.astype(np.float64), uv.astype(np.float64), K, None,
-            iterationsCount=self.params.ransac_iters, reprojectionError=self.params.ransac_px,
-            confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
-        if not ok or inl is None or len(inl) < self.params.min_inliers:
-            return None, 0 if inl is None else len(inl)
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl].astype(np.float64), uv[inl].astype(np.float64),
-                                          K, None, rvec, tvec)
-        # Re-collect inliers under the refined pose, refine once more.
-        R = cv2.Rodrigues(rvec)[0]
-        pose = make_pose(R, tvec.ravel())
-        cam = X @ R.T + tvec.ravel()
-        err = np.full(len(X), np.inf)
-        front = cam[:, 2] > 1e-6
-        err[front] = np.linalg.norm(project_points(K, pose, X[front]) - uv[front], axis=1)
-        inl2 = np.flatnonzero(err < self.params.ransac_px)
-        if len(inl2) >= self.params.min_inliers:
-            rvec, tvec = cv2.solvePnPRefineLM(X[inl2].astype(np.float64),
-                                              uv[inl2].astype(np.float64), K, None, rvec, tvec)
-            inl = inl2
-        R = cv2.Rodrigues(rvec)[0]
-        pose = make_pose(R, tvec.ravel())
-        if pose[2, 3] <= 0:
-            return None, len(inl)
+        pose, inl = pnp(X, uv, K, px=self.params.ransac_px, iters=self.params.ransac_iters,
+                        min_inliers=self.params.min_inliers)
         return pose, len(inl)

@@ -295,26 +295,26 @@ def reprojection_errors(K: np.ndarray, pose: np.ndarray, X: np.ndarray,
 
 
 def pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, *, px: float, iters: int,
-        min_inliers: int, guess: np.ndarray | None = None) -> tuple[np.ndarray | None,
-                                                                    np.ndarray]:
+        min_inliers: int) -> tuple[np.ndarray | None, np.ndarray]:
     """RANSAC PnP (AP3P), Levenberg-Marquardt on the inliers, inliers re-collected under the
-    refined pose and refined once more.  Returns (pose or None, inlier indices)."""
-    none = np.zeros(0, int)
+    refined pose and, when enough, refined on once more.  Returns (pose or None, inlier
+    indices; RANSAC's when they were too few)."""
     if len(X) < max(min_inliers, 4):
-        return None, none
+        return None, np.zeros(0, int)
     X64, uv64 = X.astype(np.float64), uv.astype(np.float64)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         X64, uv64, K, None, iterationsCount=iters, reprojectionError=px, confidence=0.9999,
         flags=cv2.SOLVEPNP_AP3P)
-    if not ok or inl is None or len(inl) < min_inliers:
-        return None, none
+    if inl is None:
+        return None, np.zeros(0, int)
     inl = inl.ravel()
-    for _ in range(2):
-        rvec, tvec = cv2.solvePnPRefineLM(X64[inl], uv64[inl], K, None, rvec, tvec)
-        pose = make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel())
-        again = np.flatnonzero(reprojection_errors(K, pose, X, uv) < px)
-        if len(again) < min_inliers:
-            break
+    if not ok or len(inl) < min_inliers:
+        return None, inl
+    rvec, tvec = cv2.solvePnPRefineLM(X64[inl], uv64[inl], K, None, rvec, tvec)
+    again = np.flatnonzero(reprojection_errors(K, make_pose(cv2.Rodrigues(rvec)[0],
+                                                            tvec.ravel()), X, uv) < px)
+    if len(again) >= min_inliers:
+        rvec, tvec = cv2.solvePnPRefineLM(X64[again], uv64[again], K, None, rvec, tvec)
         inl = again
     pose = make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel())
     if pose[2, 3] <= 0:

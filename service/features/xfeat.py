@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from ..cascade.onnx_runners import session_options
+
 MODELS = Path(__file__).resolve().parents[1] / "models"
 ONNX_NAME = "xfeat.onnx"
 MANIFEST_NAME = "xfeat.json"
@@ -117,19 +119,9 @@ class XFeat:
                  spinning: bool = False) -> None:
         models_dir = Path(models_dir)
         self.record = json.loads((models_dir / MANIFEST_NAME).read_text())
-        so = ort.SessionOptions()
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.enable_cpu_mem_arena = False
-        so.inter_op_num_threads = 1
-        if threads:
-            so.intra_op_num_threads = int(threads)
-        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        so = session_options(threads, spinning, None, "xfeat")
         self.session = ort.InferenceSession(str(models_dir / ONNX_NAME), so,
                                             providers=["CPUExecutionProvider"])
-
-    @property
-    def fingerprint(self) -> str:
-        return str(self.record["sha256"])
 
     def dense(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The graph's three maps for one RGB uint8 image, and the input/resized pixel scale."""

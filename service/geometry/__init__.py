@@ -5,6 +5,7 @@ from .crops import (
     CROP_SIZE,
     CropWarp,
     apparent_scale,
+    crop_disk_mask,
     crop_intrinsics,
     focal_along_ray,
     inplane_angle,
@@ -43,6 +44,7 @@ from .rotations import (
     rot_y,
     rot_z,
     rotation_angle,
+    skew,
 )
 from .sampling import farthest_point_sampling
 from .views import look_at_pose
@@ -59,6 +61,7 @@ __all__ = [
     "camera_center",
     "camera_centers",
     "compose",
+    "crop_disk_mask",
     "crop_intrinsics",
     "estimate_up",
     "farthest_point_sampling",
@@ -88,6 +91,7 @@ __all__ = [
     "rot_y",
     "rot_z",
     "rotation_angle",
+    "skew",
     "scaled_box",
     "similarity_to_rigid",
     "sphere_box",

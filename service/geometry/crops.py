@@ -66,6 +66,16 @@ class CropWarp:
         return CropWarp(H_rot @ self.H, self.K, Rz @ self.R_align, self.size)
 
 
+def crop_disk_mask(warp: CropWarp, source_shape: tuple[int, ...], radius: float) -> np.ndarray:
+    """uint8 mask (255 = keep) of the crop pixels within `radius` of its centre that come from
+    inside the source image, at least about 2 px from its border (5 x 5 erosion)."""
+    valid = cv2.erode(warp.warp(np.full(source_shape[:2], 255, np.uint8)),
+                      np.ones((5, 5), np.uint8))
+    mask = np.zeros_like(valid)
+    cv2.circle(mask, (warp.size // 2, warp.size // 2), int(radius), 255, -1)
+    return mask & valid
+
+
 def crop_intrinsics(focal: float, size: int = CROP_SIZE) -> np.ndarray:
     return np.array([[focal, 0.0, size / 2.0], [0.0, focal, size / 2.0], [0.0, 0.0, 1.0]])
 

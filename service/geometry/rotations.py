@@ -24,8 +24,13 @@ def rot_z(angle: float) -> np.ndarray:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = np.asarray(v, dtype=float)
-    return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    """Cross-product matrix of a 3-vector, or (..., 3, 3) matrices of (..., 3) vectors."""
+    v = np.asarray(v, dtype=float)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    out = np.zeros(v.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -z, y, -x
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = z, -y, x
+    return out
 
 
 def axis_angle_to_matrix(v: np.ndarray) -> np.ndarray:
