@@ -69,7 +69,7 @@ paths:
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
         '503':
-          description: work queue full (see Retry-After) or estimator unavailable
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
           content: *id001
           headers:
             Retry-After:
@@ -148,6 +148,14 @@ paths:
         '422':
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
   /objects/{object_id}:
     put:
       tags:
@@ -208,7 +216,7 @@ paths:
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
         '503':
-          description: work queue full (see Retry-After) or estimator unavailable
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
           content: *id001
           headers:
             Retry-After:
@@ -284,6 +292,14 @@ paths:
         '422':
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
     delete:
       tags:
       - objects
@@ -316,6 +332,14 @@ paths:
         '422':
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
   /objects/{object_id}/pose:
     post:
       tags:
@@ -368,7 +392,7 @@ paths:
           description: invalid content (manifest, K, poses, images, views)
           content: *id001
         '503':
-          description: work queue full (see Retry-After) or estimator unavailable
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
           content: *id001
           headers:
             Retry-After:

@@ -11,7 +11,6 @@ import json
 import os
 from collections.abc import Container
 from functools import lru_cache
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pydantic import Field, SecretStr, field_validator
@@ -38,8 +37,19 @@ class Settings(BaseSettings):
     log_level: str = Field("info", description="uvicorn log level")
 
     # --- store ----------------------------------------------------------------------------
-    store: Path = Field(Path("cas6d-store"), description="store directory (filesystem backend)")
-    store_backend: str = Field("filesystem", description="only 'filesystem' today")
+    store: str = Field(
+        "cas6d-store",
+        description="store directory, or a PostgreSQL URL postgresql://user:password@host/db "
+                    "(replicas on several hosts share one database)")
+    store_backend: str = Field(
+        "auto", pattern="^(auto|filesystem|postgresql)$",
+        description="auto: PostgreSQL for a postgresql:// store, else the directory store")
+    store_timeout_s: float = Field(
+        5.0, gt=0, le=300, description="PostgreSQL connection timeout; unreachable -> 503")
+    cache_bytes: int = Field(
+        1024 * MiB, ge=0,
+        description="bytes of prepared objects kept in memory per process (LRU, with "
+                    "estimator_cache_size); 0: no byte bound")
 
     # --- estimator ------------------------------------------------------------------------
     estimator: str = Field("feature-cascade", description="registered estimator name")

@@ -9,7 +9,7 @@ from fastapi import FastAPI, Request
 
 from .. import __version__
 from ..settings import Settings
-from ..store import ObjectNotFound
+from ..store import ObjectNotFound, StoreUnavailable
 from . import routes_objects, routes_ops, routes_pose
 from .metrics import MetricsMiddleware
 from .middleware import BodyLimitMiddleware
@@ -30,7 +30,7 @@ def create_app(settings: Settings | None = None, *, start: bool = True) -> FastA
         if start:
             svc.start()
             log.info("cas6d %s: estimator %s, store %s, %d thread(s), queue %d",
-                     __version__, settings.estimator, settings.store, settings.threads,
+                     __version__, settings.estimator, svc.store_name, settings.threads,
                      settings.queue_size)
         try:
             yield
@@ -48,7 +48,14 @@ def create_app(settings: Settings | None = None, *, start: bool = True) -> FastA
                                                            message="unknown object")],
                                 instance=request.url.path)
 
+    async def _store_down(request: Request, exc: StoreUnavailable):
+        return problem_response(503, str(exc), [FieldError(field="store", message=str(exc))],
+                                slug="store-unavailable", title="Store unavailable",
+                                instance=request.url.path,
+                                headers={"Retry-After": str(settings.retry_after_s)})
+
     app.add_exception_handler(ObjectNotFound, _gone)
+    app.add_exception_handler(StoreUnavailable, _store_down)
     app.include_router(routes_objects.router)
     app.include_router(routes_pose.router)
     app.include_router(routes_ops.router)

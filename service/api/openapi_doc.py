@@ -17,7 +17,7 @@ _DESCRIPTIONS = {
     413: "request body over the configured limit",
     415: "not multipart/form-data",
     422: "invalid content (manifest, K, poses, images, views)",
-    503: "work queue full (see Retry-After) or estimator unavailable",
+    503: "work queue full or store unreachable (see Retry-After), or estimator unavailable",
 }
 
 _BINARY = {"type": "string", "format": "binary"}

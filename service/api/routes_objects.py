@@ -45,7 +45,7 @@ def object_info(svc: Service, rec: ObjectRecord) -> ObjectInfo:
         image_names=list(m.get("image_names", [])),
         pose_projected_views=list(m.get("pose_projected_views", [])),
         max_pose_deviation=float(m.get("max_pose_deviation", 0.0)),
-        loaded=svc.cache.contains_id(rec.id))
+        loaded=svc.cache.contains((rec.id, rec.version)))
 
 
 async def _parse_upload(request: Request, svc: Service) -> tuple[Manifest, dict[str, bytes]]:
@@ -185,7 +185,7 @@ async def put_object(request: Request, response: Response,
 
 
 @router.get("/objects", response_model=ObjectList, summary="List objects",
-            responses=errors(401, 422))
+            responses=errors(401, 422, 503))
 def list_objects(request: Request, limit: int = Query(100, ge=1, le=1000),
                  offset: int = Query(0, ge=0, le=10**9)) -> ObjectList:
     svc = svc_of(request)
@@ -195,7 +195,7 @@ def list_objects(request: Request, limit: int = Query(100, ge=1, le=1000),
 
 
 @router.get("/objects/{object_id}", response_model=ObjectInfo, summary="Object metadata",
-            responses=errors(401, 404, 422))
+            responses=errors(401, 404, 422, 503))
 def get_object(request: Request, object_id: str = ObjectId) -> ObjectInfo:
     svc = svc_of(request)
     rec = svc.store.get(object_id)
@@ -206,7 +206,7 @@ def get_object(request: Request, object_id: str = ObjectId) -> ObjectInfo:
 
 @router.delete("/objects/{object_id}", status_code=204, summary="Delete an object",
                response_class=Response, responses={204: {"description": "deleted"},
-                                                   **errors(401, 404, 422)})
+                                                   **errors(401, 404, 422, 503)})
 def delete_object(request: Request, object_id: str = ObjectId) -> Response:
     svc = svc_of(request)
     if not svc.store.delete(object_id):

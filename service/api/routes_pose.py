@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from ..estimators import EstimatorOptions, PoseEstimate
 from ..geometry import is_rotation, matrix_to_quat, to_homogeneous
 from ..overlay import draw_overlay, encode_png
+from ..store import ObjectRecord
 from .deps import require_api_key, svc_of
 from .inputs import (
     InputError,
@@ -83,9 +84,11 @@ def _wants_png(request: Request) -> bool:
 
 
 def _estimate_job(svc: Service, record, data: bytes, camera: Camera, opts: PoseOptions,
-                  overlay: bool, enqueued: float) -> tuple[PoseEstimate, dict, np.ndarray | None,
-                                                           tuple[int, int]]:
-    """Worker thread: decode + check, prepare (cache), estimate, overlay."""
+                  overlay: bool, enqueued: float
+                  ) -> tuple[PoseEstimate, dict, np.ndarray | None, tuple[int, int], ObjectRecord]:
+    """Worker thread: decode + check, prepare (cache), estimate, overlay.  Also returns the
+    record of the object version that answered (newer than `record` when the object was
+    replaced meanwhile)."""
     s = svc.settings
     timing = {"queue": (time.perf_counter() - enqueued) * 1000.0}
     t = time.perf_counter()
@@ -98,7 +101,7 @@ def _estimate_job(svc: Service, record, data: bytes, camera: Camera, opts: PoseO
     timing["decode"] = (time.perf_counter() - t) * 1000.0
 
     t = time.perf_counter()
-    prepared, _built = svc.prepared_for(record)
+    prepared, record = svc.prepared_for(record)
     timing["prepare"] = (time.perf_counter() - t) * 1000.0
 
     base = prepared.estimator
@@ -124,7 +127,7 @@ def _estimate_job(svc: Service, record, data: bytes, camera: Camera, opts: PoseO
         png_img = draw_overlay(image, K, _finite_pose(est.pose), ext.get("center", [0, 0, 0]),
                                ext.get("size", [0, 0, 0]), detection_box=est.box)
         timing["overlay"] = (time.perf_counter() - t) * 1000.0
-    return est, timing, png_img, (w, h)
+    return est, timing, png_img, (w, h), record
 
 
 @router.post(
@@ -163,7 +166,7 @@ async def estimate_pose(request: Request, object_id: str = ObjectId):
     if record is None:
         raise not_found(object_id)
     want_png = _wants_png(request)
-    est, timing, png_img, (w, h) = await svc.queue.run(
+    est, timing, png_img, (w, h), record = await svc.queue.run(
         _estimate_job, svc, record, data, camera, opts, opts.overlay or want_png,
         time.perf_counter())
 

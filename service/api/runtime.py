@@ -13,6 +13,7 @@ from typing import Any
 
 from ..estimators import Estimator
 from .problems import ApiProblem
+from .sizing import deep_nbytes
 
 
 class WorkQueue:
@@ -64,21 +65,27 @@ class Prepared:
     estimator: Estimator
     build_ms: float
     lock: threading.Lock = field(default_factory=threading.Lock)
+    nbytes: int | None = None  # memory it holds (`sizing.deep_nbytes`), measured when cached
 
 
 class EstimatorCache:
-    """Bounded LRU of prepared estimators keyed by (object id, version).
+    """Bounded LRU of prepared estimators keyed by (object id, version): at most `size`
+    entries and, when `max_bytes` > 0, at most `max_bytes` of memory held by them (an entry
+    larger than `max_bytes` alone is used once and not kept).
 
     `get_or_build` builds each key once even when several queries miss at the same time.
     """
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, max_bytes: int = 0) -> None:
         self.size = size
+        self.max_bytes = max_bytes
         self._items: OrderedDict[tuple[str, str], Prepared] = OrderedDict()
         self._lock = threading.Lock()
         self._building: dict[tuple[str, str], threading.Lock] = {}
         self.hits = 0
         self.misses = 0
+        self.evictions = 0
+        self.nbytes = 0
 
     def __len__(self) -> int:
         return len(self._items)
@@ -90,15 +97,30 @@ class EstimatorCache:
                 self._items.move_to_end(key)
             return item
 
+    def _drop(self, key: tuple[str, str]) -> None:
+        item = self._items.pop(key)
+        self.nbytes -= item.nbytes or 0
+
     def put(self, key: tuple[str, str], item: Prepared) -> None:
+        if item.nbytes is None:
+            item.nbytes = deep_nbytes(item.estimator)
         with self._lock:
             # One version per id: a new version evicts the old one.
-            for k in [k for k in self._items if k[0] == key[0] and k != key]:
-                del self._items[k]
+            for k in [k for k in self._items if k[0] == key[0]]:
+                self._drop(k)
+            if self.max_bytes and item.nbytes > self.max_bytes:
+                self.evictions += 1
+                return
             self._items[key] = item
-            self._items.move_to_end(key)
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
+            self.nbytes += item.nbytes
+            while len(self._items) > self.size or (self.max_bytes
+                                                   and self.nbytes > self.max_bytes):
+                self._drop(next(iter(self._items)))
+                self.evictions += 1
+
+    def contains(self, key: tuple[str, str]) -> bool:
+        with self._lock:
+            return key in self._items
 
     def contains_id(self, object_id: str) -> bool:
         with self._lock:
@@ -107,7 +129,7 @@ class EstimatorCache:
     def evict(self, object_id: str) -> None:
         with self._lock:
             for k in [k for k in self._items if k[0] == object_id]:
-                del self._items[k]
+                self._drop(k)
 
     def get_or_build(self, key: tuple[str, str], build: Callable[[], Prepared]
                      ) -> tuple[Prepared, bool]:

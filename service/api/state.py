@@ -25,6 +25,9 @@ from .runtime import EstimatorCache, Prepared, WorkQueue
 log = logging.getLogger("service.api")
 
 
+class _VersionMoved(Exception):
+    """The store holds a newer version of the object than the record being prepared."""
+
 
 @dataclass
 class Service:
@@ -40,8 +43,8 @@ class Service:
     # ------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
         s = self.settings
-        self.store = open_store(s.store_backend, s.store)
-        self.cache = EstimatorCache(s.estimator_cache_size)
+        self.store = open_store(s.store_backend, s.store, timeout_s=s.store_timeout_s)
+        self.cache = EstimatorCache(s.estimator_cache_size, s.cache_bytes)
         self.queue = WorkQueue(s.threads, s.queue_size, s.retry_after_s)
         self.load_estimators()
         m = self.metrics
@@ -51,6 +54,10 @@ class Service:
                 lambda: self.cache.hits, "counter")
         m.gauge("cas6d_estimator_cache_misses_total", "estimator cache misses (builds)",
                 lambda: self.cache.misses, "counter")
+        m.gauge("cas6d_estimator_cache_bytes", "memory held by the prepared estimators in "
+                "memory (CAS6D_CACHE_BYTES bounds it)", lambda: self.cache.nbytes)
+        m.gauge("cas6d_estimator_cache_evictions_total", "prepared estimators dropped to keep "
+                "the cache within its bounds", lambda: self.cache.evictions, "counter")
         m.gauge("cas6d_work_in_flight", "CPU jobs running or queued", lambda: self.queue.in_flight)
         m.gauge("cas6d_work_capacity", "CPU jobs admitted at once", lambda: self.queue.capacity)
         m.gauge("cas6d_work_rejected_total", "requests refused with 503 (queue full)",
@@ -99,6 +106,12 @@ class Service:
             return self.estimator_error
         self.estimator_error = None
         return None
+
+    @property
+    def store_name(self) -> str:
+        """The store's location for logs (a database URL without its password)."""
+        return str(getattr(self.store, "name", None) or getattr(self.store, "root", None)
+                   or self.settings.store)
 
     @property
     def estimator_name(self) -> str:
@@ -194,11 +207,17 @@ class Service:
             "image_sizes": [list(s) for s in sizes],
         }
 
-    def prepared_for(self, record: ObjectRecord) -> tuple[Prepared, bool]:
-        """The cached estimator of this object version, built from the store on a miss."""
+    def prepared_for(self, record: ObjectRecord) -> tuple[Prepared, ObjectRecord]:
+        """The cached estimator of this object version, built from the store on a miss, and
+        the record it was built for: the store's current version when the object was
+        replaced after `record` was read (raises ObjectNotFound when it was deleted)."""
+        moved: list[ObjectRecord] = []
 
         def build() -> Prepared:
             stored = self.store.load(record.id)
+            if stored.record.version != record.version:
+                moved.append(stored.record)
+                raise _VersionMoved
             manifest = Manifest.model_validate(stored.manifest)
             support, _ = self.decode_support(manifest, stored.images)
             data = self.kept_prepared(record)
@@ -209,7 +228,11 @@ class Service:
                 self.keep_prepared(record, prepared)
             return prepared
 
-        return self.cache.get_or_build((record.id, record.version), build)
+        try:
+            prepared, _built = self.cache.get_or_build((record.id, record.version), build)
+        except _VersionMoved:
+            return self.prepared_for(moved[0])
+        return prepared, record
 
     def model_versions(self) -> tuple[dict[str, str | None] | None, str | None]:
         path = model_dir() / "manifest.json"

@@ -1,4 +1,4 @@
-"""The object-store interface the API talks to (filesystem today, S3-compatible later)."""
+"""The object-store interface the API talks to (a directory with SQLite, or PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ T = TypeVar("T")
 
 class StoreError(Exception):
     """Base class of store errors."""
+
+
+class StoreUnavailable(StoreError):
+    """The store cannot be reached now (e.g. the database is down); retrying may succeed."""
 
 
 class ObjectExists(StoreError):

@@ -53,7 +53,8 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout: float = 60.0) -> Server:
+    def start(self, timeout: float = 60.0, wait_for: str = "/readyz") -> Server:
+        """Start the server and wait until `wait_for` answers 200."""
         self.port = free_port()
         self.starts += 1
         log = open(self.log_dir / f"server-{self.port}-{self.starts}.log", "wb")  # noqa: SIM115
@@ -67,7 +68,7 @@ class Server:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited with {self.proc.returncode}: {self.log()}")
             try:
-                r = httpx.get(self.url + "/readyz", timeout=2.0)
+                r = httpx.get(self.url + wait_for, timeout=2.0)
                 if r.status_code == 200:
                     return self
             except httpx.HTTPError:
@@ -133,25 +134,67 @@ def lmo_ape() -> LmoObject:
                      support, visible[::step][:6], float(obj.diameter))
 
 
-# ----------------------------------------------------------------------------------- servers
+# ----------------------------------------------------------------------------------- postgres
 @pytest.fixture(scope="session")
-def real_server(tmp_path_factory):
-    """The default estimator (the real contract), default settings except the store."""
-    d = tmp_path_factory.mktemp("real")
-    server = Server(d / "store", d).start()
+def postgres():
+    """One PostgreSQL server for the session: initdb + pg_ctl in a temporary directory,
+    127.0.0.1 only; stopped and deleted at the end."""
+    from service.store.pg_server import LocalPostgres, find_pg_bin
+
+    if find_pg_bin() is None:
+        pytest.skip("PostgreSQL binaries (initdb, pg_ctl) not found: install postgresql "
+                    "(Debian: /usr/lib/postgresql/<major>/bin) or set CAS6D_PG_BIN")
+    pg = LocalPostgres().start()
+    yield pg
+    pg.stop()
+
+
+_DATABASES = iter(range(1, 10**6))
+
+
+@pytest.fixture
+def pg_url(postgres) -> str:
+    """A new empty database on the session's server (its URL)."""
+    return postgres.create_database(f"cas6d_test_{next(_DATABASES)}")
+
+
+def store_location(kind: str, d: Path, request) -> str:
+    """A directory store under `d`, or a new database on the session's PostgreSQL server."""
+    if kind == "directory":
+        return str(d / "store")
+    pg = request.getfixturevalue("postgres")
+    return pg.create_database(f"cas6d_{d.name.replace('-', '_').lower()}")
+
+
+# ----------------------------------------------------------------------------------- servers
+STORES = ["directory", "postgresql"]
+
+
+@pytest.fixture(scope="session", params=STORES)
+def real_server(request, tmp_path_factory):
+    """Default settings except the store.  On the directory store it runs the default
+    estimator (the real contract); on PostgreSQL the test-oracle estimator, so that the
+    contract's upload, list, restart and delete paths run against the database in seconds."""
+    d = tmp_path_factory.mktemp(f"real-{request.param}")
+    env = {}
+    if request.param == "postgresql":
+        from . import fake_estimators  # noqa: F401 - registers test-oracle in this process too
+
+        env = {"CAS6D_ESTIMATOR": "test-oracle", "CAS6D_ESTIMATOR_MODULES": FAKE_MODULE}
+    server = Server(store_location(request.param, d, request), d, env=env).start()
     yield server
     server.stop()
 
 
-@pytest.fixture(scope="session")
-def fake_server(tmp_path_factory):
+@pytest.fixture(scope="session", params=STORES)
+def fake_server(request, tmp_path_factory):
     """The test-only oracle estimator, an API key, small limits and a tiny work queue."""
-    d = tmp_path_factory.mktemp("fake")
+    d = tmp_path_factory.mktemp(f"fake-{request.param}")
     (d / "models").mkdir()
     (d / "models" / "manifest.json").write_text(json.dumps({
         "format": "cas6d-onnx", "model_version": "test-1",
         "files": {"detector": {"path": "detector.onnx", "sha256": "abc123"}}}))
-    server = Server(d / "store", d, env={
+    server = Server(store_location(request.param, d, request), d, env={
         "CAS6D_MODEL_DIR": str(d / "models"),
         "CAS6D_ESTIMATOR": "test-oracle", "CAS6D_ESTIMATOR_MODULES": FAKE_MODULE,
         "CAS6D_API_KEY": API_KEY, "CAS6D_THREADS": "1", "CAS6D_QUEUE_SIZE": "1",

@@ -10,11 +10,14 @@ for a flat image.  Also for tests:
 * `options.stages = n` sleeps n * 0.25 s in `estimate` (to fill the work queue);
 * `options.prior_pose` is returned as the pose (tracking pass-through);
 * a support set whose id starts with "slowbuild" sleeps 5 s while preparing (kill -9 test).
+
+`test-kept` is `test-oracle` with a kept preparation (cross-replica tests).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 
 import numpy as np
@@ -60,3 +63,33 @@ class OracleEstimator(Estimator):
         return PoseEstimate(pose, 1.0 if i is not None else 0.5,
                             np.array([w * 0.25, h * 0.25, w * 0.75, h * 0.75]), cands,
                             {"oracle": ms, "total": ms})
+
+
+@register("test-kept")
+class KeptOracleEstimator(OracleEstimator):
+    """`test-oracle` whose image index is a kept preparation (`prepared_key`): saved to the
+    store at upload and read back by a replica that prepares the object later (its build is
+    then counted with trigger "disk")."""
+
+    def __init__(self, support, options=None) -> None:
+        if options is not None and options.prepared is not None:
+            Estimator.__init__(self, support, options)
+            self.prepared = options.prepared
+        else:
+            super().__init__(support, options)
+            self.prepared = self.index
+        self.index = dict(self.prepared)
+
+    @classmethod
+    def prepared_key(cls) -> str:
+        return "test-kept-1"
+
+    def save_prepared(self, f) -> None:
+        f.write(json.dumps(self.prepared).encode())
+
+    @classmethod
+    def load_prepared(cls, f) -> dict:
+        doc = json.loads(f.read())
+        if not isinstance(doc, dict):
+            raise ValueError("not an image index")
+        return doc
