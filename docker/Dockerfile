@@ -14,7 +14,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY service ./service
-RUN pip install --no-cache-dir . && python -c "import service.api, service.estimators"
+RUN pip install --no-cache-dir '.[postgres]' \
+    && python -c "import service.api, service.estimators, service.store.postgres"
 
 RUN useradd --system --uid 10001 --no-create-home --home-dir /nonexistent cas6d \
     && mkdir -p /data && chown cas6d:cas6d /data
