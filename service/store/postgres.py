@@ -3,7 +3,7 @@
 Tables (schema version in ``cas6d_schema``, migrated by the service at start)::
 
     cas6d_object_versions  (object_id, version) -> manifest, support data
-    cas6d_images           (object_id, version, idx) -> name, encoded image bytes
+    cas6d_images           (object_id, version, idx) -> the encoded image of views[idx]
     cas6d_objects          id -> current version + the record's fields (the visible index)
     cas6d_prepared         (object_id, version, key) -> an estimator's kept preparation
 
@@ -15,6 +15,9 @@ transaction-scoped advisory lock, so of several concurrent uploads of a new id e
 creates it and the others get `ObjectExists`.  Kept preparations reference their object
 version (foreign key, ON DELETE CASCADE): they go with the version, and one saved for a
 version that has just been replaced or deleted is refused.
+
+User-given strings (image names, units) are kept inside `json` values, which hold any text
+(a `text` column refuses NUL characters); ids and versions are checked before they reach SQL.
 
 Connection failures raise `StoreUnavailable` (the API answers 503 with Retry-After); the schema
 is created or migrated on the first successful connection.
@@ -66,7 +69,6 @@ MIGRATIONS: list[tuple[int, list[str]]] = [
                object_id text NOT NULL,
                version text NOT NULL,
                idx integer NOT NULL,
-               name text NOT NULL,
                data bytea NOT NULL,
                PRIMARY KEY (object_id, version, idx),
                FOREIGN KEY (object_id, version)
@@ -75,7 +77,7 @@ MIGRATIONS: list[tuple[int, list[str]]] = [
                id text PRIMARY KEY,
                version text NOT NULL,
                num_views integer NOT NULL,
-               units text NOT NULL,
+               units json NOT NULL,
                created_at text NOT NULL,
                updated_at text NOT NULL,
                size_bytes bigint NOT NULL,
@@ -273,11 +275,11 @@ class PostgresStore(ObjectStore):
                          " support_data) VALUES (%s, %s, %s, %s)",
                          (oid, version, Json(manifest), Json(support_data)))
             with conn.cursor() as cur:
-                cur.executemany("INSERT INTO cas6d_images (object_id, version, idx, name, data)"
-                                " VALUES (%s, %s, %s, %s, %s)",
-                                [(oid, version, i, n, images[n]) for i, n in enumerate(names)])
-            values = (rec.version, rec.num_views, rec.units, rec.created_at, rec.updated_at,
-                      rec.size_bytes, Json(rec.meta))
+                cur.executemany("INSERT INTO cas6d_images (object_id, version, idx, data)"
+                                " VALUES (%s, %s, %s, %s)",
+                                [(oid, version, i, images[n]) for i, n in enumerate(names)])
+            values = (rec.version, rec.num_views, Json(rec.units), rec.created_at,
+                      rec.updated_at, rec.size_bytes, Json(rec.meta))
             if old is None:
                 conn.execute(f"INSERT INTO cas6d_objects ({_RECORD_COLUMNS}) VALUES"
                              " (%s, %s, %s, %s, %s, %s, %s, %s)", (oid, *values))
@@ -323,8 +325,9 @@ class PostgresStore(ObjectStore):
             manifest, support = conn.execute(
                 "SELECT manifest, support_data FROM cas6d_object_versions"
                 " WHERE object_id = %s AND version = %s", (object_id, rec.version)).fetchone()
-            images = {name: bytes(data) for name, data in conn.execute(
-                "SELECT name, data FROM cas6d_images WHERE object_id = %s AND version = %s"
+            names = [v["image"] for v in manifest["views"]]
+            images = {names[i]: bytes(data) for i, data in conn.execute(
+                "SELECT idx, data FROM cas6d_images WHERE object_id = %s AND version = %s"
                 " ORDER BY idx", (object_id, rec.version))}
             return StoredObject(rec, manifest, images, support)
 

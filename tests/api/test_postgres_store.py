@@ -153,6 +153,22 @@ def test_unreachable_database_then_back():
         pg.stop()
 
 
+def test_any_text_in_names_and_units_round_trips(pg_url):
+    """Image names and units are user text: NUL and other control characters included."""
+    s = PostgresStore(pg_url)
+    m = manifest("odd")
+    m["units"] = "m\x00m"
+    names = ["a\x00.png", "b\n\t.png", "c\u00e9\U0001f600.png", "d.png"]
+    for v, n in zip(m["views"], names, strict=True):
+        v["image"] = n
+    imgs = {n: b"\x89PNG" + bytes([i]) for i, n in enumerate(names)}
+    rec, _ = s.put(m, imgs, {"note": "\x00"}, meta={"image_names": names})
+    assert rec.units == "m\x00m" and s.get("odd") == rec
+    obj = s.load("odd")
+    assert obj.images == imgs and obj.manifest == m and obj.support_data == {"note": "\x00"}
+    assert obj.record.meta == {"image_names": names}
+
+
 def test_invalid_url_is_refused():
     with pytest.raises(ValueError, match="invalid PostgreSQL URL"):
         PostgresStore("postgresql://h/db?bogus_option=1")
