@@ -165,6 +165,8 @@ async def estimate_pose(request: Request, object_id: str = ObjectId):
     record = await run_in_threadpool(svc.store.get, object_id)
     if record is None:
         raise not_found(object_id)
+    if svc.before_pose is not None:
+        await svc.before_pose(record.id)
     want_png = _wants_png(request)
     est, timing, png_img, (w, h), record = await svc.queue.run(
         _estimate_job, svc, record, data, camera, opts, opts.overlay or want_png,

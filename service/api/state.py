@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,6 +40,8 @@ class Service:
     estimator_error: str | None = None
     estimators: list[str] = field(default_factory=list)
     estimator_params: EstimatorParams | None = None  # the configured options, checked
+    # awaited with the object id before each pose job (Ray Serve: multiplexing by object)
+    before_pose: Callable[[str], Awaitable[None]] | None = None
 
     # ------------------------------------------------------------------------- lifecycle
     def start(self) -> None:
