@@ -134,8 +134,10 @@ class PostgresStore(ObjectStore):
         self._lock = threading.Lock()
         self._schema_ok = False
         self._schema_lock = threading.Lock()
-        with contextlib.suppress(StoreUnavailable):  # not reachable yet: retried on each use
+        try:
             self._ensure_schema()
+        except StoreUnavailable as exc:  # not reachable yet: retried on each use
+            log.warning("%s; the schema is checked again on each request", exc)
 
     # ------------------------------------------------------------------------ connections
     def _connect(self) -> psycopg.Connection:
