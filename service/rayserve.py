@@ -66,9 +66,10 @@ def build_app(*, replicas: int | None = 2, autoscale: tuple[int, int] | None = N
               env: dict[str, str] | None = None):
     """The Ray Serve application: `replicas` fixed replicas, or `autoscale` = (min, max)
     with `target_ongoing` requests per replica; `max_ongoing` requests admitted by a replica
-    at once (its own work queue answers 503 beyond `CAS6D_THREADS + CAS6D_QUEUE_SIZE`) and
-    `max_queued` waiting in Ray's router (beyond: 503); `env` is set in each replica before
-    the app reads its settings."""
+    at once (its own work queue answers 503 with Retry-After beyond `CAS6D_THREADS +
+    CAS6D_QUEUE_SIZE`, so `max_ongoing` above that keeps this answer) and `max_queued`
+    waiting in Ray's router (beyond: Ray's own plain 503, without Retry-After); `env` is set
+    in each replica before the app reads its settings."""
     from ray import serve
 
     env = dict(env if env is not None else {k: v for k, v in os.environ.items()
@@ -150,13 +151,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects-per-replica", type=int, default=8,
                    help="objects a replica holds prepared (multiplexing LRU)")
     p.add_argument("--replica-cpus", type=float, default=1.0, help="CPUs reserved per replica")
-    p.add_argument("--max-ongoing", type=int, default=16,
-                   help="requests a replica takes at once")
+    p.add_argument("--max-ongoing", type=int, default=None,
+                   help="requests a replica takes at once (default: CAS6D_THREADS + "
+                        "CAS6D_QUEUE_SIZE + 2, so that the replica's own 503 with Retry-After "
+                        "answers an overload before Ray's plain 503)")
     p.add_argument("--max-queued", type=int, default=64,
                    help="requests waiting in Ray's router; beyond: 503")
     args = p.parse_args(argv)
     if args.replicas < 1:
         p.error("--replicas must be >= 1")
+    from .settings import Settings
+
+    settings = Settings()
+    max_ongoing = args.max_ongoing or settings.threads + settings.queue_size + 2
     try:
         import ray
         from ray import serve
@@ -173,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         serve.run(build_app(replicas=args.replicas, autoscale=args.autoscale,
                             target_ongoing=args.target_ongoing,
                             objects_per_replica=args.objects_per_replica,
-                            num_cpus=args.replica_cpus, max_ongoing=args.max_ongoing,
+                            num_cpus=args.replica_cpus, max_ongoing=max_ongoing,
                             max_queued=args.max_queued),
                   name=APP_NAME, route_prefix="/", blocking=False)
         print(f"cas6d on Ray Serve at http://{args.host}:{args.port}", flush=True)
