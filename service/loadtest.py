@@ -237,6 +237,7 @@ def _upload(url: str, manifest: dict, images: dict[str, bytes]) -> None:
 def run(args: argparse.Namespace) -> dict:
     from .store.pg_server import LocalPostgres
 
+    load_before = [round(x, 2) for x in os.getloadavg()]
     work = Path(tempfile.mkdtemp(prefix="cas6d-load-"))
     pg = None
     store = args.store
@@ -288,7 +289,10 @@ def run(args: argparse.Namespace) -> dict:
         "duration_s": args.duration, "max_requests": args.max_requests,
         "timeout_s": args.timeout,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version()},
+                    "python": platform.python_version(),
+                    "load_average_1_5_15_min": {"before": load_before,
+                                                "after": [round(x, 2) for x in os.getloadavg()]},
+                    "nice": os.nice(0)},
         "store": "postgresql (local, loopback)" if pg is not None else "postgresql (--store)",
         "phases": [asdict(p) for p in phases],
         "overload_answers_503": all(p.statuses.get("503", 0) > 0 for p in phases
@@ -302,7 +306,8 @@ def table(doc: dict) -> str:
     rows = ["| phase | offered | answered 200/s | 503 | p50 / p95 ms (200) | p95 ms (503) |"
             " failures |", "|---|---|---|---|---|---|---|"]
     for p in doc["phases"]:
-        offered = (f"{p['concurrency']} clients" if p["mode"] == "closed"
+        n = p["concurrency"]
+        offered = (f"{n} client{'s' * (n != 1)}" if p["mode"] == "closed"
                    else f"{p['offered_rps']} req/s")
         lat, l503 = p["latency_ms"], p["latency_503_ms"]
         rows.append(f"| {p['name']} | {offered} | {p['throughput_rps']} |"

@@ -28,7 +28,10 @@ schema = schemathesis.openapi.from_path(REPO / "openapi.yaml")
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
           response_headers_conformance, response_schema_conformance]
 
-pytestmark = pytest.mark.slow
+# The directory store only: the HTTP layer's answers to random input do not depend on the
+# store, and the PostgreSQL store's own edge cases are in test_postgres_store.py.
+pytestmark = [pytest.mark.slow,
+              pytest.mark.parametrize("real_server", ["directory"], indirect=True)]
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ def test_loadtest_overload_answers_503_with_retry_after(tmp_path, postgres, lmo_
     r = subprocess.run(
         [sys.executable, "-m", "service.loadtest", "--estimator", "test-oracle",
          "--estimator-modules", FAKE_MODULE, "--query-options", '{"stages": 1}',
-         "--data", str(LMO), "--threads", "1", "--queue-size", "1", "--duration", "2",
+         "--data", str(LMO), "--threads", "1", "--queue-size", "1", "--duration", "1.5",
          "--max-requests", "40", "--store", postgres.create_database("cas6d_load"),
          "--json", str(out)], cwd=REPO, env=clean_env(PYTHONPATH=str(REPO)),
         capture_output=True, text=True, timeout=120)
