@@ -100,10 +100,6 @@ SCHEMA_VERSION = MIGRATIONS[-1][0]
 _RECORD_COLUMNS = "id, version, num_views, units, created_at, updated_at, size_bytes, meta"
 
 
-def is_postgres_url(store: str) -> bool:
-    return str(store).startswith(("postgresql://", "postgres://"))
-
-
 def redact(url: str) -> str:
     """The URL without its password (for logs and errors)."""
     try:
@@ -142,8 +138,11 @@ class PostgresStore(ObjectStore):
     # ------------------------------------------------------------------------ connections
     def _connect(self) -> psycopg.Connection:
         try:
+            # TCP keepalives: a database host that vanished is noticed in about 20 s
             return psycopg.connect(self.url, connect_timeout=max(1, round(self.timeout_s)),
-                                   application_name=self.application_name)
+                                   application_name=self.application_name, keepalives=1,
+                                   keepalives_idle=10, keepalives_interval=5,
+                                   keepalives_count=2)
         except psycopg.OperationalError as exc:
             raise StoreUnavailable(f"database {self.name} unreachable: "
                                    f"{str(exc).strip().splitlines()[0]}") from exc
