@@ -2,7 +2,8 @@
 
 `LocalPostgres` makes a cluster in a fresh temporary directory, serves it on 127.0.0.1 at a
 free port (trust authentication, loopback only) and removes it on `stop`.  Run as root, it
-runs the server as the `postgres` system user (PostgreSQL refuses to run as root).  The
+runs the server as the `postgres` system user, or `nobody` where there is none (PostgreSQL
+refuses to run as root).  The
 binaries are looked up in `$CAS6D_PG_BIN`, Debian's `/usr/lib/postgresql/<major>/bin`, then
 `PATH`.
 """
@@ -79,10 +80,13 @@ class LocalPostgres:
     def start(self, timeout: float = 60.0) -> LocalPostgres:
         """Make the cluster in a new temporary directory and start the server."""
         self.root = Path(tempfile.mkdtemp(prefix="cas6d-pg-"))
-        if os.geteuid() == 0:
-            pw = pwd.getpwnam("postgres")
+        if os.geteuid() == 0:  # PostgreSQL refuses root: run it as postgres (or nobody)
+            try:
+                pw = pwd.getpwnam("postgres")
+            except KeyError:
+                pw = pwd.getpwnam("nobody")
             os.chown(self.root, pw.pw_uid, pw.pw_gid)
-            self._user, self._group = "postgres", pw.pw_gid
+            self._user, self._group = pw.pw_name, pw.pw_gid
         self._run("initdb", "-D", str(self.data_dir), "-A", "trust", "-U", "cas6d", "-E", "UTF8",
                   "--no-sync", "--no-instructions")
         self.port = _free_port()
