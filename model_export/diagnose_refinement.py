@@ -56,8 +56,8 @@ def run(root, objects, shots: int, limit: int, skip: int, rot_deg: float, depth:
         task = prepare_task(root, 2, obj, shots, limit=limit, skip=skip)
         queries, target = bop_queries(task)
         frame = task.support.frame
-        feat = build_estimator("feature-cascade", task.support)
-        learned = build_estimator("cascade", task.support)
+        feat = build_estimator("cascade", task.support)
+        learned = build_estimator("learned-cascade", task.support)
         rng = np.random.default_rng(seed)
         errs: dict[str, list[dict]] = {r: [] for r in REFINERS}
         for q in queries:

@@ -16,7 +16,7 @@ from pathlib import Path
 from pydantic import Field
 
 from service.estimators.base import register
-from service.estimators.cascade import CascadeEstimator, CascadeOptions
+from service.estimators.learned_cascade import CascadeEstimator, CascadeOptions
 
 from .nets import Cas6D
 from .runners_torch import TorchRunners

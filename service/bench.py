@@ -1,6 +1,7 @@
-"""Latency, memory and throughput of the cascade on LM-O queries (a benchmark, not a test).
+"""Latency, memory and throughput of the estimators on LM-O queries (a benchmark, not a test).
 
-    python -m service.bench --json docs/bench.json
+    python -m service.bench --profiles cascade --shots 32 --json docs/bench_cascade.json
+    python -m service.bench --json docs/bench.json      # every profile
 
 Every onnxruntime profile runs in a child process that never imports torch, so
 its peak RSS is what a serving worker needs.  From a checkout with the `train` extra,
@@ -51,11 +52,13 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "shipped-spinning": ("shipped", 3, {"spinning": True}),
     "shipped-arena": ("shipped", 3, {"arena": True}),
     "paper-arena": ("paper", 3, {"arena": True}),
-    # the real-photo feature cascade (XFeat, sparse model, PnP stages, featuremetric)
-    "features": ("shipped", 3, {"estimator": "feature-cascade"}),
+    # the default estimator: XFeat, the sparse model, the PnP and featuremetric stages
+    "cascade": ("shipped", 3, {"estimator": "cascade"}),
 }
 # "initialiser": an init="template" profile's nearest-view phases (its template_* timings)
-STAGES = ("initialiser", "detector", "box_search", "selector", "refiner", "total")
+# the learned profiles' phases, then the default cascade's (proposals, hypotheses, stages)
+STAGES = ("initialiser", "detector", "box_search", "selector", "refiner", "detect",
+          "hypotheses", "refine", "total")
 
 
 def _queries(root: Path, obj: int, shots: int, n: int):
@@ -112,7 +115,7 @@ def child(args) -> None:
     support, queries = _queries(args.root, args.object, args.shots, args.queries + args.warmup)
     _, k, opts = PROFILES[args.profiles]
     opts = dict(opts)
-    name = opts.pop("estimator", "cascade")
+    name = opts.pop("estimator", "learned-cascade")
     row, _ = time_estimator(name, support, queries, k, {"threads": args.threads, **opts},
                             args.warmup)
     row["peak_rss_mb"] = round(peak_rss_mb(), 1)

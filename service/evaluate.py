@@ -36,7 +36,7 @@ import numpy as np
 from . import metrics
 from .estimators import Estimator, EstimatorOptions, PoseEstimate, build_estimator
 from .estimators.base import OptionsError, validate_options
-from .geometry import ObjectFrame, camera_centers, sphere_box
+from .geometry import ObjectFrame, camera_centers, project_points, sphere_box
 from .support import SupportSet, read_image
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -51,6 +51,16 @@ class EvalQuery:
     box_gt: np.ndarray  # [x0, y0, x1, y1] gt detection box (compared with estimate.box)
     box_gt_model: np.ndarray | None = None  # gt box of the projected model points
     meta: dict = field(default_factory=dict)
+    keep_box: np.ndarray | None = None  # when set, the photo outside this box is painted grey
+
+
+def grey_outside(image: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """The photo with everything outside `box` [x0, y0, x1, y1] (pixels) painted mid-grey."""
+    x0, y0 = np.maximum(np.floor(box[:2]).astype(int), 0)
+    x1, y1 = np.ceil(box[2:]).astype(int)
+    out = np.full_like(image, 128)
+    out[y0:max(y1, y0), x0:max(x1, x0)] = image[y0:max(y1, y0), x0:max(x1, x0)]
+    return out
 
 
 @dataclass
@@ -183,6 +193,8 @@ def evaluate_queries(estimator: Estimator, queries: Sequence[EvalQuery], target:
     records = []
     for q in queries:
         image = read_image(q.image_path)
+        if q.keep_box is not None:
+            image = grey_outside(image, q.keep_box)
         err = None
         t0 = time.perf_counter()
         try:
@@ -306,13 +318,20 @@ def bop_queries(task) -> tuple[list[EvalQuery], EvalTarget]:
 def evaluate_bop_object(root, scene: int, obj_id: int, shots: int, estimator_name: str,
                         limit: int | None = None, options: EstimatorOptions | None = None, *,
                         min_visib: float = 0.7, progress: bool = False,
-                        fail_fast: bool = False, skip: int = 0) -> tuple[dict, list[dict]]:
-    """One object of one BOP scene at one shot count -> (summary row, per-query records)."""
+                        fail_fast: bool = False, skip: int = 0,
+                        grey: bool = False) -> tuple[dict, list[dict]]:
+    """One object of one BOP scene at one shot count -> (summary row, per-query records).
+    With `grey`, each query photo is painted grey outside the object's true projected
+    extent box (evidence from the scene around the object is gone)."""
     from .datasets import bop
 
     task = bop.prepare_task(root, scene, obj_id, shots, limit=limit, min_visib=min_visib,
                             skip=skip)
     queries, target = bop_queries(task)
+    if grey:
+        for q in queries:
+            uv = project_points(q.K, q.pose_gt, task.support.frame.corners)
+            q.keep_box = np.r_[uv.min(0), uv.max(0)]
     keys = {"dataset": "bop", "scene": int(scene), "object": int(obj_id), "shots": int(shots),
             "estimator": estimator_name}
     return _run(estimator_name, task.support, queries, target, options, keys, progress,
@@ -506,6 +525,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--min-visib", type=float, default=0.7)
     b.add_argument("--skip", type=int, default=0,
                    help="leave out the first N queries (e.g. those a setting was tuned on)")
+    b.add_argument("--grey-outside", action="store_true",
+                   help="paint each query grey outside the object's true projected extent box")
     d = sub.add_parser("dtu", help="DTU MVS scan (cameras.json)")
     common(d, _SHARED / "dtu_scan24", "16")
     f = sub.add_parser("folder", help="a posed capture in the support-folder format")
@@ -539,7 +560,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     row, records = evaluate_bop_object(
                         args.root, args.scene, obj_id, shots, name, args.limit, options,
                         min_visib=args.min_visib, progress=progress, fail_fast=args.fail_fast,
-                        skip=args.skip)
+                        skip=args.skip, grey=args.grey_outside)
                 else:
                     run = evaluate_dtu if args.dataset == "dtu" else evaluate_folder
                     row, records = run(args.root, shots, name, args.limit, options,

@@ -28,16 +28,17 @@ from .evaluate import markdown_table, stage_table
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
-ESTIMATORS = ("nearest-view", "sift-pnp", "cascade")
+ESTIMATORS = ("nearest-view", "sift-pnp", "learned-cascade", "cascade")
 OBJECT_NAMES = {1: "ape", 5: "can", 12: "holepuncher"}
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
 
 # ------------------------------------------------------------------ running evaluations
 def run_eval(name: str, argv: list[str], out: Path, reuse: bool, env: dict | None = None):
-    """One `service.evaluate` process -> (summary rows, per-query records)."""
+    """One `service.evaluate` process -> (summary rows, per-query records).  With `reuse`, a
+    finished run's rows are read instead (its records too where they were kept)."""
     rows_p, recs_p = out / f"{name}.json", out / f"{name}.jsonl"
-    if not (reuse and rows_p.is_file() and recs_p.is_file()):
+    if not (reuse and rows_p.is_file()):
         out.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "service.evaluate", *argv, "--quiet",
                "--json", str(rows_p), "--per-query", str(recs_p)]
@@ -45,14 +46,15 @@ def run_eval(name: str, argv: list[str], out: Path, reuse: bool, env: dict | Non
         t0 = time.time()
         subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ, **(env or {})},
                        stdout=subprocess.DEVNULL)
-        print(f"  {time.time() - t0:.0f} s", flush=True)
+        print(f"  {name}: {time.time() - t0:.0f} s", flush=True)
     rows = json.loads(rows_p.read_text())
-    recs = [json.loads(line) for line in recs_p.read_text().splitlines() if line.strip()]
+    recs = ([json.loads(line) for line in recs_p.read_text().splitlines() if line.strip()]
+            if recs_p.is_file() else [])
     return rows, recs
 
 
 def parse_spec(spec: str) -> tuple[str, list[str]]:
-    """'cascade:init=template' -> ('cascade', ['--option', 'init=template']); the whole spec
+    """'cascade:min_score=0' -> ('cascade', ['--option', 'min_score=0']); the whole spec
     is the row label."""
     name, _, opts = spec.partition(":")
     argv: list[str] = []
@@ -65,58 +67,59 @@ def _slug(spec: str) -> str:
     return spec.replace(":", "_").replace("=", "-").replace(";", "_")
 
 
-def run_all(args) -> dict:
-    out = args.runs
-    reuse = args.reuse
+def plan(args) -> list[tuple[str, str, str, list[str]]]:
+    """Every evaluation of the report: (section, label, run name, evaluate argv)."""
     lmo = ["bop", "--root", str(args.lmo), "--scene", "2", "--objects", "1,5,12"]
-    res: dict = {"main": {}, "heldout": {}, "ablation": {}, "dtu": ([], [])}
+    jobs = []
     for spec in args.estimators:
         name, opts = parse_spec(spec)
-        res["main"][spec] = run_eval(f"lmo_{_slug(spec)}", [
-            *lmo, "--estimator", name, *opts, "--shots", "16,32", "--limit", str(args.limit)],
-            out, reuse)
-        for r in res["main"][spec][0]:
-            r["estimator"] = spec
+        slug = _slug(spec)
+        jobs.append(("main", spec, f"lmo_{slug}", [*lmo, "--estimator", name, *opts,
+                                                   "--shots", "16,32", "--limit",
+                                                   str(args.limit)]))
         if args.heldout:  # every query after the first `limit`: none was used to choose a setting
-            res["heldout"][spec] = run_eval(f"heldout_lmo_{_slug(spec)}", [
+            jobs.append(("heldout", spec, f"heldout_lmo_{slug}", [
                 *lmo, "--estimator", name, *opts, "--shots", "16,32", "--skip",
-                str(args.limit)], out, reuse)
-            for r in res["heldout"][spec][0]:
-                r["estimator"] = spec
-        rows, recs = run_eval(f"dtu_{_slug(spec)}", ["dtu", "--root", str(args.dtu), "--shots",
-                                                     "16", "--estimator", name, *opts], out, reuse)
-        for r in rows:
-            r["estimator"] = spec
-        res["dtu"][0].extend(rows)
-        res["dtu"][1].extend(recs)
+                str(args.limit)]))
+        jobs.append(("dtu", spec, f"dtu_{slug}", ["dtu", "--root", str(args.dtu), "--shots",
+                                                  "16", "--estimator", name, *opts]))
+        if args.cape:
+            jobs.append(("cape", spec, f"cape_{slug}", [
+                "folder", "--root", str(args.cape), "--shots", "16,32", "--limit",
+                str(args.cape_limit), "--estimator", name, *opts]))
     if args.ablation_estimator:
         name, opts = parse_spec(args.ablation_estimator)
         abl = [*lmo, "--estimator", name, *opts, "--shots", "32", "--limit",
                str(args.ablation_limit)]
-        for k in (1, 3, 5, 7):
-            res["ablation"][f"K = {k}"] = run_eval(f"abl_k{k}", [*abl, "--top-k", str(k)], out,
-                                                   reuse)
-        for s in (0, 1, 2):
-            res["ablation"][f"stages = {s}"] = run_eval(
-                f"abl_stages{s}", [*abl, "--top-k", "3", "--stages", str(s)], out, reuse)
+        for k in (1, 2, 3, 5):
+            jobs.append(("ablation", f"K = {k}", f"abl_k{k}", [*abl, "--top-k", str(k)]))
+        for st in (0, 1, 2):
+            jobs.append(("ablation", f"stages = {st}", f"abl_stages{st}",
+                         [*abl, "--top-k", "3", "--stages", str(st)]))
+    return jobs
+
+
+def run_all(args) -> dict:
+    """The plan's evaluations, `args.jobs` processes at a time (finished ones are reused with
+    `--reuse`), gathered by section."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = plan(args)
+    env = {"OMP_NUM_THREADS": "1"} if args.jobs > 1 else None
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        done = list(pool.map(lambda j: run_eval(j[2], j[3], args.runs, args.reuse, env), jobs))
+    res: dict = {"main": {}, "heldout": {}, "ablation": {}, "dtu": ([], []), "cape": ([], [])}
+    for (section, label, _, _), (rows, recs) in zip(jobs, done, strict=True):
+        if section != "ablation":
+            for r in rows:
+                r["estimator"] = label
+        if section in ("dtu", "cape"):
+            res[section][0].extend(rows)
+            res[section][1].extend(recs)
+        else:
+            res[section][label] = (rows, recs)
+    if "K = 3" in res["ablation"]:
         res["ablation"]["stages = 3"] = res["ablation"]["K = 3"]
-        off = ["--option", "box_search=[]"]
-        one = [*off, "--option", "detect_peaks=1"]
-        for label, slug, opts in (("box search off", "nosearch", off),
-                                  ("1 peak, box search off", "nosearch_1peak", one)):
-            for s in (0, 3):
-                res["ablation"][label + (", stages = 0" if s == 0 else "")] = run_eval(
-                    f"abl_{slug}_stages{s}", [*abl, "--top-k", "3", "--stages", str(s), *opts],
-                    out, reuse)
-        for s in (0, 3):  # best of K in the order the selector gave (the ranker before)
-            res["ablation"]["rank = initial" + (", stages = 0" if s == 0 else "")] = run_eval(
-                f"abl_rank-initial_stages{s}", [*abl, "--top-k", "3", "--stages", str(s),
-                                                "--option", "rank=initial"], out, reuse)
-        res["ablation"]["head = bins"] = res["ablation"]["K = 3"]
-        if args.regression_model_dir:
-            res["ablation"]["head = regression"] = run_eval(
-                "abl_regression", [*abl, "--top-k", "3"], out, reuse,
-                env={"CAS6D_MODEL_DIR": str(args.regression_model_dir)})
     return res
 
 
@@ -165,15 +168,11 @@ def ablation_table(abl: dict, limit: int) -> str:
             name, str(sum(r["n_queries"] for r in rows)), _pct(_mean(rows, "add01")),
             _pct(_mean(rows, "prj5")), f"{rot:.1f}", f"{_mean(rows, 'ms_per_query'):.0f}",
             f"{rss:.0f}" if rss else "-"]) + " |")
-    if "head = regression" not in abl:
-        lines.append("| head = regression | - | not trained | - | - | - | - |")
     return "\n".join(lines) + (f"\n\nLM-O objects 1, 5, 12 at 32 shots, first {limit} queries "
-                               "per object; `stages = 0` is the selector's initial pose; "
-                               "`box search off` keeps the chosen peak's box as decoded, "
-                               "`1 peak` takes the detector's highest peak unchecked (the "
-                               "pipeline before the box search), and `rank = initial` keeps "
-                               "the selector's order of the K candidates instead of ranking "
-                               "them by agreement.")
+                               "per object; `K` candidates are refined and the best kept; "
+                               "`stages = 0` is the best hypothesis unrefined, 1 after the "
+                               "PnP stage, 2 after the 320-px featuremetric stage, 3 (the "
+                               "default) after the 640-px one.")
 
 
 # ------------------------------------------------------------------ figures
@@ -339,15 +338,20 @@ def write_results(res: dict, args, minutes: float) -> tuple[str, str]:
         "DTU scan 24 (16 support views, the rest queries; Prj-5 = reprojection of the "
         "extent box corners):", "", markdown_table(res["dtu"][0]),
     ]
+    if res["cape"][0]:
+        summary += ["", f"A capture of an object no shipped network was trained or tuned on "
+                    f"(`{Path(args.cape).name}`, real photos with SfM poses; the first "
+                    f"{args.cape_limit} queries after the farthest-point-sampled supports; "
+                    "SfM units, so ADD uses the extent box's corners):", "",
+                    markdown_table(res["cape"][0])]
     if res["heldout"]:
         n = {r["object"]: r["n_queries"] for rows, _ in res["heldout"].values() for r in rows
              if r["shots"] == 32}
         summary += ["", f"Held out: the same, on every query after the first {args.limit} per "
                     f"object ({', '.join(f'{n[o]}' for o in sorted(n))} queries of objects "
-                    f"{', '.join(str(o) for o in sorted(n))} at 32 shots). The settings chosen "
-                    f"on LM-O (the box search's, the ranker's and the trunk weight's) were "
-                    f"picked on the first "
-                    f"{args.limit}; these queries played no part:", "",
+                    f"{', '.join(str(o) for o in sorted(n))} at 32 shots). Every setting "
+                    f"chosen on LM-O was picked on the first {args.limit}; these queries "
+                    f"played no part:", "",
                     main_table(res["heldout"])]
     if res["ablation"]:
         summary += ["", f"Ablation (`{args.ablation_estimator}`):", "",
@@ -393,14 +397,17 @@ def main(argv=None) -> int:
     ap.add_argument("--dtu", type=Path, default=SHARED / "dtu_scan24")
     ap.add_argument("--limit", type=int, default=50, help="LM-O queries per object")
     ap.add_argument("--ablation-limit", type=int, default=20)
+    ap.add_argument("--cape", type=Path, default=SHARED / "captures" / "mold_gold_cape",
+                    help="a posed capture folder evaluated with `folder` ('' to skip)")
+    ap.add_argument("--cape-limit", type=int, default=40)
     ap.add_argument("--estimators", type=lambda s: s.split(","), default=list(ESTIMATORS),
                     help="comma-separated specs NAME[:KEY=VALUE;...] (options as in evaluate)")
     ap.add_argument("--ablation-estimator", default="cascade",
                     help="spec of the estimator ablated over K and stages ('' to skip)")
     ap.add_argument("--figure-estimator", default="cascade",
                     help="spec whose per-stage errors and qualitative grid are drawn")
-    ap.add_argument("--regression-model-dir", type=Path, default=None,
-                    help="an exported model with the regression head, for the ablation")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="evaluations run at once (each single-threaded when > 1)")
     ap.add_argument("--runs", type=Path, default=ROOT / "docs" / "eval" / "report")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs")
     ap.add_argument("--readme", type=Path, default=ROOT / "README.md")

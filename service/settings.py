@@ -52,7 +52,7 @@ class Settings(BaseSettings):
                     "estimator_cache_size); 0: no byte bound")
 
     # --- estimator ------------------------------------------------------------------------
-    estimator: str = Field("feature-cascade", description="registered estimator name")
+    estimator: str = Field("cascade", description="registered estimator name")
     estimator_modules: str = Field(
         "", description="comma-separated extra modules to import (they register estimators)")
     estimator_cache_size: int = Field(16, ge=1, le=10_000,
@@ -62,7 +62,7 @@ class Settings(BaseSettings):
     estimator_options: str = Field(
         "{}", description="JSON object of the estimator's options (checked at start: "
                           "docs/configuration.md), e.g. for the cascade "
-                          '{"align": "nearest", "detect_max_sides": [320], "stages": 3}')
+                          '{"min_score": 0.3, "featuremetric_sizes": [320]}')
 
     # --- limits ---------------------------------------------------------------------------
     max_body_bytes: int = Field(256 * MiB, ge=1024, description="request body limit (413)")

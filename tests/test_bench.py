@@ -22,7 +22,7 @@ def test_profile_times_its_phases(lmo, profile):
     support, queries = lmo
     model, k, opts = PROFILES[profile]
     assert model == "shipped"
-    row, _ = time_estimator("cascade", support, queries, k, {"threads": 2, **opts}, 0)
+    row, _ = time_estimator("learned-cascade", support, queries, k, {"threads": 2, **opts}, 0)
     assert row["queries"] == 1 and row["k"] == k
     assert set(row["stages"]) == set(STAGES)
     st = {s: row["stages"][s]["p50_ms"] for s in STAGES}

@@ -167,12 +167,12 @@ def test_cascade_estimator_takes_the_options():
     from service.estimators import EstimatorOptions, build_estimator
 
     support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
-    est = build_estimator("cascade", support, EstimatorOptions(
+    est = build_estimator("learned-cascade", support, EstimatorOptions(
         extra={"box_search": [], "detect_peaks": 1}))
     assert est.pipeline.cfg.box_search == () and est.pipeline.cfg.detect_peaks == 1
-    est = build_estimator("cascade", support, EstimatorOptions(
+    est = build_estimator("learned-cascade", support, EstimatorOptions(
         extra={"box_search": [[0.1, 0.2], [0.05, 0.1]], "box_search_views": 2}))
     assert est.pipeline.cfg.box_search == ((0.1, 0.2), (0.05, 0.1))
     assert est.pipeline.cfg.box_search_views == 2
     with pytest.raises(ValueError, match="box_search"):
-        build_estimator("cascade", support, EstimatorOptions(extra={"box_search": [[0.1]]}))
+        build_estimator("learned-cascade", support, EstimatorOptions(extra={"box_search": [[0.1]]}))

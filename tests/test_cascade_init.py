@@ -26,7 +26,8 @@ def lmo_query():
 def _build(support, **extra):
     from service.estimators import EstimatorOptions, build_estimator
 
-    return build_estimator("cascade", support, EstimatorOptions(top_k=3, stages=0, extra=extra))
+    return build_estimator("learned-cascade", support,
+                           EstimatorOptions(top_k=3, stages=0, extra=extra))
 
 
 def test_template_init_starts_from_the_nearest_view_candidates(lmo_query):

@@ -142,3 +142,30 @@ def test_xfeat_onnx_matches_torch():
         np.testing.assert_allclose(o, t.reshape(o.shape), atol=2e-4)
     feats = runtime.extract(image, top_k=512)
     assert len(feats) == 512 and np.all(np.diff(feats.scores) <= 1e-7)
+
+
+def test_featuremetric_align_recovers_a_perturbed_pose():
+    """On a smooth synthetic descriptor map, with the points' descriptors read at their true
+    projections, the alignment brings a pose 4 degrees / 6 % in depth off back to the truth."""
+    import cv2
+
+    from service.features.featuremetric import align
+    from service.features.xfeat import sample_map_grad
+    from service.geometry import axis_angle_to_matrix, make_pose, project
+
+    rng = np.random.default_rng(3)
+    noise = rng.normal(size=(40, 40, 16)).astype(np.float32)
+    dense = cv2.GaussianBlur(noise, (0, 0), 3.0).transpose(2, 0, 1)
+    dense /= np.linalg.norm(dense, axis=0, keepdims=True)
+    Kc = np.array([[500.0, 0, 160], [0, 500.0, 160], [0, 0, 1]])
+    X = rng.uniform(-0.7, 0.7, (300, 3))
+    truth = make_pose(np.eye(3), [0.0, 0.0, 4.0])
+    D, _ = sample_map_grad(dense, project(Kc, X @ truth[:, :3].T + truth[:, 3]))
+    axis = np.array([1.0, 2.0, 0.5]) / np.linalg.norm([1.0, 2.0, 0.5])
+    start = make_pose(axis_angle_to_matrix(np.radians(4.0) * axis), [0.1, -0.05, 4.24])
+    out = align(dense, Kc, start, X, D, iters=60)
+    assert np.degrees(rotation_angle(out[:, :3], truth[:, :3])) < 0.5
+    assert abs(out[2, 3] / 4.0 - 1) < 5e-3
+    assert np.linalg.norm(out[:2, 3]) < 0.01
+    # fewer than 6 points: the pose is returned as given
+    np.testing.assert_array_equal(align(dense, Kc, start, X[:5], D[:5]), start)

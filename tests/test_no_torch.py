@@ -43,7 +43,7 @@ from service.datasets import bop
 from service.estimators import EstimatorOptions, build_estimator
 from service.support import read_image
 task = bop.prepare_task(sys.argv[1], 2, 1, 16, limit=1)
-est = build_estimator("cascade", task.support, EstimatorOptions(top_k=2))
+est = build_estimator("learned-cascade", task.support, EstimatorOptions(top_k=2))
 q = task.queries[0]
 res = est.estimate(read_image(q.image_path), q.K)
 assert res.pose is not None and len(res.candidates) == 2

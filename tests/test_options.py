@@ -23,7 +23,7 @@ from service.estimators import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILTIN = ("cascade", "feature-cascade", "nearest-view", "sift-pnp")
+BUILTIN = ("cascade", "learned-cascade", "nearest-view", "sift-pnp")
 
 
 @pytest.mark.parametrize("name", BUILTIN)
@@ -39,10 +39,12 @@ def test_every_builtin_estimator_declares_a_strict_options_model(name):
 
 
 @pytest.mark.parametrize(("name", "extra", "needle"), [
-    ("cascade", {"trunk_weight": -1}, "option 'trunk_weight': Input should be greater than"),
-    ("cascade", {"align": "closest"}, "option 'align'"),
-    ("cascade", {"detect_max_sides": [16]}, "option 'detect_max_sides'"),
-    ("cascade", {"template_options": {"n_templatez": 3}}, "option 'template_options.n_templatez'"),
+    ("learned-cascade", {"trunk_weight": -1},
+     "option 'trunk_weight': Input should be greater than"),
+    ("learned-cascade", {"align": "closest"}, "option 'align'"),
+    ("learned-cascade", {"detect_max_sides": [16]}, "option 'detect_max_sides'"),
+    ("learned-cascade", {"template_options": {"n_templatez": 3}},
+     "option 'template_options.n_templatez'"),
     ("nearest-view", {"n_templates": 0}, "option 'n_templates'"),
     ("sift-pnp", {"detector": "yolo"}, "option 'detector'"),
     ("sift-pnp", {"detector_options": {"desc_radius": 0}}, "'detector_options.desc_radius'"),
@@ -83,7 +85,8 @@ def test_the_settings_add_runtime_options_the_estimator_has():
     s = Settings(estimator="cascade", estimator_options='{"trunk_weigth": 1}')
     with pytest.raises(OptionsError, match="trunk_weigth"):
         s.estimator_params()
-    s = Settings(estimator="cascade", estimator_options='{"threads": 3, "stages": 2}')
+    s = Settings(estimator="learned-cascade",
+                 estimator_options='{"threads": 3, "stages": 2}')
     assert s.estimator_params().threads == 3 and s.estimator_params().stages == 2
 
 
@@ -112,7 +115,7 @@ def test_the_evaluation_cli_refuses_bad_options_before_any_work(capsys):
     err = capsys.readouterr().err
     assert "error: estimator 'nearest-view': option 'trunk_weigth': unknown option" in err
     with pytest.raises(SystemExit):
-        main(["bop", "--root", "/nonexistent", "--estimator", "cascade", "--option",
+        main(["bop", "--root", "/nonexistent", "--estimator", "learned-cascade", "--option",
               "trunk_weight=-2"])
     assert "option 'trunk_weight'" in capsys.readouterr().err
 

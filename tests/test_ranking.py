@@ -114,7 +114,7 @@ def test_cascade_estimator_takes_the_rank_options():
     from service.estimators import EstimatorOptions, OptionsError, build_estimator
 
     support = bop.prepare_task(LMO, 2, 5, 16, limit=1).support
-    est = build_estimator("cascade", support, EstimatorOptions(
+    est = build_estimator("learned-cascade", support, EstimatorOptions(
         extra={"rank": "initial", "consensus_deg": 20, "trunk_weight": 1.5}))
     assert est.pipeline.cfg.rank == "initial" and est.pipeline.cfg.consensus_deg == 20.0
     assert est.pipeline.cfg.trunk_weight == 1.5
@@ -123,4 +123,4 @@ def test_cascade_estimator_takes_the_rank_options():
                  "grey_surroundings", "grey_box_scale", "depth_calibration_views",
                  "fixed_depth_stages"):
         with pytest.raises(OptionsError, match=f"option '{gone}': unknown option"):
-            build_estimator("cascade", support, EstimatorOptions(extra={gone: 1}))
+            build_estimator("learned-cascade", support, EstimatorOptions(extra={gone: 1}))

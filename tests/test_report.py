@@ -24,12 +24,11 @@ def test_main_table_means_over_objects():
     assert lines[-1].startswith("| **mean** | 20.0 / 30.0 | 25.0 / 30.0 |")
 
 
-def test_ablation_table_marks_missing_regression_head():
+def test_ablation_table_takes_the_median_over_queries():
     recs = [{"rot_err_deg": 10.0}, {"rot_err_deg": None}, {"rot_err_deg": 30.0}]
     abl = {"K = 1": ([_row("cascade", 1, 32, 0.2, 0.4)], recs)}
     table = report.ablation_table(abl, 20)
     assert "| K = 1 | 10 | 20.0 | 40.0 | 30.0 | 100 | 500 |" in table
-    assert "| head = regression | - | not trained |" in table
     assert "first 20 queries" in table
 
 
@@ -57,13 +56,14 @@ def test_heldout_runs_skip_the_tuning_queries(monkeypatch, tmp_path):
     monkeypatch.setattr(report, "run_eval", fake_run_eval)
     args = report.argparse.Namespace(
         runs=tmp_path, reuse=False, lmo=tmp_path, dtu=tmp_path, limit=50,
-        estimators=["nearest-view", "cascade:rank=initial"], heldout=True,
-        ablation_estimator="", ablation_limit=20, figure_estimator="cascade")
+        estimators=["nearest-view", "cascade:min_score=0"], heldout=True,
+        ablation_estimator="", ablation_limit=20, figure_estimator="cascade", jobs=1,
+        cape=None, cape_limit=40)
     res = report.run_all(args)
-    held = calls["heldout_lmo_cascade_rank-initial"]
+    held = calls["heldout_lmo_cascade_min_score-0"]
     assert held[held.index("--skip") + 1] == "50" and "--limit" not in held
-    assert held[held.index("--option") + 1] == "rank=initial"
-    main = calls["lmo_cascade_rank-initial"]
+    assert held[held.index("--option") + 1] == "min_score=0"
+    main = calls["lmo_cascade_min_score-0"]
     assert main[main.index("--limit") + 1] == "50" and "--skip" not in main
     _, block = report.write_results(res, args, 1.0)
     assert "every query after the first 50 per object (10, 10 queries of objects 5, 12" in block

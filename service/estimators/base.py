@@ -193,4 +193,4 @@ def build_estimator(
 
 def _load_builtin() -> None:
     # Imported lazily so that importing the interface never pulls every estimator.
-    from . import cascade, feature_cascade, nearest_view, sift_pnp  # noqa: F401
+    from . import cascade, learned_cascade, nearest_view, sift_pnp  # noqa: F401

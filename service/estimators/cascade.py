@@ -1,169 +1,467 @@
-"""The learned Cas6D pipeline as an estimator: onnxruntime stages (`cascade`).
+"""Poses from real-photo features and the support set's geometry (XFeat + triangulation + PnP).
 
-`CascadeEstimator` adapts `service.cascade.CascadePipeline` to the estimator
-interface for any runners; the PyTorch twin (`cascade-torch`, in
-`model_export`) only swaps the runners, so both share every line here.
+Prepare (per object): every support view is cut as a look-at crop of the object
+sphere (`crop_size` px, the sphere spanning `fill` of it), XFeat finds keypoints
+inside the sphere, and `features.sparse_model` matches nearby views under their
+known epipolar geometry and triangulates the tracks into a sparse model of
+the object (points inside the extent box only, so the scene around it is left out).
+
+Query:
+
+1. **Proposals**: object centres and sizes from the learned detector (its
+   heat-map peaks, the one the learned selector verifies first) and from
+   `nearest-view`'s template detection (its refined best and its raw peaks).
+2. **Hypotheses**: for each proposal, a ray crop at the supports' scale, XFeat,
+   matching to the model's descriptors, RANSAC PnP.  Each hypothesis is a
+   candidate.
+3. **Verification**: a candidate's score is the share of the model points it
+   should see (points observed by support views near its viewing direction)
+   whose dense XFeat descriptor in a crop cut at the candidate's pose agrees
+   with the point's descriptor.  Only the object's projected points are read,
+   never the photo around them.
+4. **Cascade** (the best `top_k` candidates, three stages coarse to fine): a PnP
+   stage re-cuts the crop at the current pose and matches keypoints only to model
+   points projecting within `stage_radii` (24 crop px) of where that pose puts
+   them; then two featuremetric stages (`features.featuremetric`) move the pose
+   so that XFeat's dense descriptors at the projected model points agree with
+   the points' own, on a 320-px crop (descriptor stride 8 px) and a 640-px crop
+   (stride 4 px of the 320-px crop): the search narrows from a 24-px match radius
+   to one 8-px descriptor cell, then to half of one.
+   The featuremetric stages pin the depth down far better than sparse matches.
+   A refined pose is kept only when its verification score is not lower.
+5. **Best of K** by the verification score; below `min_score` the object counts
+   as not found (the candidates are still returned).
+
+A query's `prior_pose` (one or more poses) replaces steps 1-2: the given poses are the
+hypotheses.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
-import threading
-from functools import lru_cache
-from typing import IO, Literal
+import logging
+import time
+from dataclasses import dataclass
+from typing import IO
 
 import numpy as np
 from pydantic import Field
 
-from ..cascade import CascadeConfig, CascadePipeline, StageRunners, prepare_support
-from ..cascade.manifest import MODEL_DIR, load_manifest, model_dir
-from ..cascade.onnx_runners import OnnxRunners
 from ..cascade.prepare import PreparedSupport
-from .base import Candidate, Estimator, EstimatorOptions, EstimatorParams, PoseEstimate, register
-from .nearest_view import NearestViewEstimator, NearestViewOptions
+from ..features.featuremetric import align
+from ..features.sparse_model import (
+    SparseModel,
+    ViewFeatures,
+    build_sparse_model,
+    match_to_model,
+    mnn_pair_matcher,
+    pnp,
+    view_pairs,
+)
+from ..features.xfeat import MANIFEST_NAME, MODELS, XFeat, sample_map
+from ..geometry import (
+    CROP_FILL,
+    CROP_SIZE,
+    camera_center,
+    camera_centers,
+    crop_disk_mask,
+    object_crop,
+    project_points,
+    ray_crop,
+)
+from ..support import SupportSet
+from .base import (
+    Candidate,
+    Estimator,
+    EstimatorOptions,
+    EstimatorParams,
+    PoseEstimate,
+    register,
+)
+from .learned_cascade import OnnxCascadeEstimator
+from .nearest_view import NearestViewEstimator, extent_corners, projected_box
 
-__all__ = ["MODEL_DIR", "CascadeEstimator", "CascadeOptions", "model_dir"]
-_lock = threading.Lock()
 
-
-class CascadeOptions(CascadeConfig, EstimatorParams):
-    """Options of the cascade: the pipeline's settings (`CascadeConfig`), defaults from the
-    model where it has them, and how the initial poses and onnxruntime are set up."""
-
-    stages: int | None = Field(
-        None, ge=0, description="refiner stages to run; default: all of the model's")
-    rotations_deg: tuple[float, ...] | None = Field(
-        None, min_length=1,
-        description="in-plane rotations the support crops are prepared at, degrees; "
-                    "default: the model's")
-    init: Literal["learned", "template"] = Field(
-        "learned",
-        description="initial poses from the learned detector, check and search (learned), "
-                    "or the K candidates of nearest-view for the learned refiner (template)")
-    template_options: NearestViewOptions = Field(
-        default_factory=NearestViewOptions, description="options of the template initialiser")
-    threads: int | None = Field(
-        None, ge=1, le=256,
-        description="onnxruntime threads per session; the server sets the cores divided by "
-                    "the workers")
+class FeatureCascadeOptions(EstimatorParams):
+    crop_size: int = Field(320, ge=64, le=1024, description="look-at crop side, px (a "
+                                                              "multiple of 32)")
+    fill: float = Field(0.8, gt=0, le=1, description="share of the crop the object sphere "
+                                                      "spans (supports and queries)")
+    support_keypoints: int = Field(1024, ge=16, le=8192, description="XFeat keypoints per "
+                                                                      "support crop")
+    query_keypoints: int = Field(1024, ge=16, le=8192, description="XFeat keypoints per "
+                                                                    "query crop")
+    threshold: float = Field(0.02, gt=0, lt=1, description="XFeat keypoint heat threshold")
+    neighbours: int = Field(8, ge=1, le=64, description="support views each view is matched "
+                                                         "with")
+    min_pair_deg: float = Field(3.0, ge=0, le=90, description="smallest angle between two "
+                                                               "matched support views")
+    max_pair_deg: float = Field(45.0, gt=0, le=180, description="largest angle between two "
+                                                                 "matched support views")
+    ratio: float = Field(0.9, gt=0, le=1, description="ratio test between support views")
+    epipolar_px: float = Field(3.0, gt=0, description="Sampson distance gate of support "
+                                                       "matches, crop px")
+    reproj_px: float = Field(2.0, gt=0, description="triangulation reprojection gate, crop px")
+    box_margin: float = Field(0.05, ge=-1, le=1, description="model points are kept inside "
+                              "the extent box widened by this share of its size (< 0: "
+                              "inside the sphere only)")
+    min_views: int = Field(2, ge=2, le=64, description="observations a model point needs")
+    query_ratio: float = Field(0.95, gt=0, le=1, description="ratio test of query matches")
+    ransac_px: float = Field(6.0, gt=0, description="PnP RANSAC threshold, crop px")
+    ransac_iters: int = Field(2000, ge=10, le=100_000, description="PnP RANSAC iterations")
+    stage_ransac_iters: int = Field(300, ge=10, le=100_000, description="PnP RANSAC "
+                                    "iterations in the cascade stages (matches gated by "
+                                    "the stage radius are mostly inliers)")
+    min_inliers: int = Field(8, ge=4, description="PnP inliers a pose needs")
+    proposals: int = Field(1, ge=0, le=16, description="raw template peaks tried besides the "
+                                                        "refined detection")
+    learned_peaks: int = Field(3, ge=0, le=16, description="learned detector peaks its "
+                               "selector verifies; the first is a proposal (0: the learned "
+                               "detector is off)")
+    stage_radii: tuple[float, ...] = Field((24.0,), description="per PnP stage, "
+                                           "how far (crop px) a keypoint may lie from a model "
+                                           "point's projection to match it")
+    verify_views_deg: float = Field(35.0, gt=0, le=180, description="model points verified: "
+                                    "those seen by support views this close to the pose's "
+                                    "viewing direction")
+    verify_cos: float = Field(0.7, gt=-1, lt=1, description="descriptor cosine a verified "
+                                                             "point must reach")
+    featuremetric_iters: int = Field(30, ge=0, le=500, description="function evaluations of "
+                                     "the featuremetric alignment after the stages (0: off)")
+    featuremetric_sizes: tuple[int, ...] = Field((320, 640), description="crop side (px) of each "
+                                                 "featuremetric stage after the PnP stages")
+    featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
+                                       "featuremetric residuals (descriptor units)")
+    object_only: bool = Field(False, description="grey every crop cut at a known pose "
+                              "(support views, candidates) outside the object's projected "
+                              "extent box, so descriptors read the object, not its "
+                              "surroundings")
+    min_score: float = Field(0.0, ge=0, le=1, description="the best candidate's verification "
+                             "score below which the object counts as not found "
+                             "(docs/model.md, confidence)")
+    threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
-    arena: bool = Field(False, description="onnxruntime's CPU memory arena")
-
-    def config(self, model_stages: int, model_rotations: tuple[float, ...]) -> CascadeConfig:
-        """The pipeline's settings, with the model's stages and rotations where unset."""
-        fields = self.model_dump(include=set(CascadeConfig.model_fields))
-        fields["stages"] = model_stages if self.stages is None else self.stages
-        fields["rotations_deg"] = self.rotations_deg or model_rotations
-        return CascadeConfig(**fields)
 
 
-def _prepared_for(prep: PreparedSupport, cfg: CascadeConfig) -> bool:
-    """Whether a kept preparation was made at the rotations `cfg` asks for."""
-    rotations = np.radians(np.asarray(cfg.rotations_deg, float))
-    return prep.rotations.shape == rotations.shape and np.allclose(prep.rotations, rotations)
+FORMAT_VERSION = 1
+log = logging.getLogger(__name__)
 
 
-@lru_cache(maxsize=4)
-def onnx_runners(path: str, threads: int | None, spinning: bool,
-                 arena: bool = False) -> OnnxRunners:
-    """One set of sessions per process (and per model directory / thread setting)."""
-    return OnnxRunners(load_manifest(path), threads=threads, spinning=spinning,
-                       cache_dir=os.environ.get("CAS6D_ORT_CACHE"), arena=arena)
+@dataclass
+class FeaturePrepared:
+    """What the feature cascade keeps per object: the sparse model, the learned detector's
+    prepared support, and the options the model was built with."""
+
+    model: SparseModel
+    learned: PreparedSupport | None
+    build: str  # JSON of the model-building options
+
+    def save(self, f) -> None:
+        arrays = {f"model.{k}": v for k, v in self.model.to_arrays().items()}
+        if self.learned is not None:
+            arrays.update({f"learned.{k}": v for k, v in self.learned.to_arrays().items()})
+        np.savez(f, format_version=FORMAT_VERSION, build=np.asarray(self.build), **arrays)
+
+    @staticmethod
+    def load(f) -> FeaturePrepared:
+        with np.load(f) as z:
+            if int(z["format_version"]) != FORMAT_VERSION:
+                raise ValueError(f"feature model format {int(z['format_version'])} is not "
+                                 f"{FORMAT_VERSION}; prepare the object again")
+            part = {k: {n.split(".", 1)[1]: z[n] for n in z.files if n.startswith(k + ".")}
+                    for k in ("model", "learned")}
+            return FeaturePrepared(SparseModel.from_arrays(part["model"]),
+                                   PreparedSupport.from_arrays(part["learned"])
+                                   if part["learned"] else None, str(z["build"]))
 
 
-class CascadeEstimator(Estimator):
-    Options = CascadeOptions
-    params: CascadeOptions
+@register("cascade")
+class FeatureCascadeEstimator(Estimator):
+    Options = FeatureCascadeOptions
+    params: FeatureCascadeOptions
 
-    def __init__(self, support, options: EstimatorOptions | None = None):
+    def __init__(self, support: SupportSet, options: EstimatorOptions | None = None) -> None:
         super().__init__(support, options)
-        self.runners = self.make_runners()
-        cfg = self.params.config(len(self.runners.refiner_sizes), self.rotations_deg())
-        self.pipeline = CascadePipeline(self.runners, cfg)
-        self.prepared = self.options.prepared
-        if self.prepared is None or not _prepared_for(self.prepared, cfg):
-            self.prepared = prepare_support(support, self.runners, cfg)
-        # init="template": the classical detector + retrieval of `nearest-view` proposes the
-        # K initial poses and the learned refiner takes over
-        self.init = self.params.init
-        self.initialiser = None
-        if self.init == "template":
-            self.initialiser = NearestViewEstimator(support, EstimatorOptions(
-                top_k=self.options.top_k, extra=self.params.template_options))
+        t0 = time.perf_counter()
+        self.cfg = self.params
+        kept = self.options.prepared
+        if not (isinstance(kept, FeaturePrepared) and kept.build == self._build_settings()):
+            kept = None
+        self.xfeat = XFeat(threads=self.cfg.threads, spinning=self.cfg.spinning)
+        self.detector = NearestViewEstimator(support, EstimatorOptions(top_k=1))
+        self.learned = None
+        if self.cfg.learned_peaks > 0:
+            self.learned = OnnxCascadeEstimator(support, EstimatorOptions(
+                extra={"threads": self.cfg.threads, "spinning": self.cfg.spinning,
+                       "detect_peaks": self.cfg.learned_peaks},
+                prepared=None if kept is None else kept.learned))
+        self.corners = extent_corners(support)
+        self.frame = support.frame
+        box = self._box()
+        self._box_corners = self.corners if box is None else np.array(
+            [[x, y, z] for x in (box[0][0], box[1][0]) for y in (box[0][1], box[1][1])
+             for z in (box[0][2], box[1][2])])
+        poses_n = support.normalised_poses()
+        self.model: SparseModel = kept.model if kept is not None else self._build_model(poses_n)
+        dirs = camera_centers(poses_n)
+        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        self.prepared = FeaturePrepared(self.model, None if self.learned is None
+                                        else self.learned.prepared, self._build_settings())
+        self.build_ms = (time.perf_counter() - t0) * 1000.0
 
-    def make_runners(self) -> StageRunners:
-        raise NotImplementedError
+    _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
+                     "min_pair_deg", "max_pair_deg", "ratio", "epipolar_px", "reproj_px",
+                     "box_margin", "min_views", "object_only")
 
-    def rotations_deg(self) -> tuple[float, ...]:
-        return CascadeConfig().rotations_deg
+    def _build_settings(self) -> str:
+        """The options the sparse model depends on, as kept with it."""
+        return json.dumps({k: getattr(self.cfg, k) for k in self._BUILD_FIELDS},
+                          sort_keys=True)
+
+    def _build_model(self, poses_n: list[np.ndarray]) -> SparseModel:
+        t0 = time.perf_counter()
+        views = []
+        n = len(poses_n)
+        for i, (view, pose_n) in enumerate(zip(self.support.views, poses_n, strict=True)):
+            warp = self._crop_at(view.K, pose_n)
+            feats = self._features(view.image, warp, self.cfg.support_keypoints, pose_n)
+            views.append(ViewFeatures(warp.K, warp.pose_to_crop(pose_n), feats.keypoints,
+                                      feats.descriptors))
+            if (i + 1) % 8 == 0 or i + 1 == n:
+                log.info("object %s: features of %d / %d support views (%.1f s)",
+                         self.support.id, i + 1, n, time.perf_counter() - t0)
+        pairs = view_pairs([v.pose for v in views], self.cfg.neighbours, self.cfg.max_pair_deg,
+                           self.cfg.min_pair_deg)
+        model = build_sparse_model(
+            views, pairs, match_pair=mnn_pair_matcher(self.cfg.ratio, 1.0),
+            epipolar_px=self.cfg.epipolar_px, reproj_px=self.cfg.reproj_px,
+            min_views=self.cfg.min_views, box=self._box())
+        log.info("object %s: %d model points from %d view pairs (%.1f s)", self.support.id,
+                 len(model), len(pairs), time.perf_counter() - t0)
+        return model
+
+    # -- the preparation kept by the store ----------------------------------------------------
+
+    @classmethod
+    def check_ready(cls) -> None:
+        """Load the bundled graphs; raises with the reason when they are unusable."""
+        XFeat()
+        OnnxCascadeEstimator.check_ready()
+
+    @classmethod
+    def prepared_key(cls) -> str:
+        """XFeat's and the learned feature stage's sha256 (12 hex digits each)."""
+        xfeat = "none"
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            xfeat = str(json.loads((MODELS / MANIFEST_NAME).read_text())["sha256"])[:12]
+        return f"{xfeat}-{OnnxCascadeEstimator.prepared_key()[:12]}"
 
     def save_prepared(self, f: IO[bytes]) -> None:
         self.prepared.save(f)
 
     @classmethod
-    def load_prepared(cls, f: IO[bytes]) -> PreparedSupport:
-        return PreparedSupport.load(f)
+    def load_prepared(cls, f: IO[bytes]) -> FeaturePrepared:
+        return FeaturePrepared.load(f)
+
+    def _box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The uploaded extent box in the normalised frame, widened by `box_margin` of its
+        size; None when only the sphere is known."""
+        if self.frame.corners is None or self.cfg.box_margin < 0:
+            return None
+        c = self.frame.normalise_points(self.frame.corners)
+        lo, hi = c.min(0), c.max(0)
+        pad = self.cfg.box_margin * (hi - lo)
+        return lo - pad, hi + pad
+
+    # -- crops and features -------------------------------------------------------------------
+
+    def _crop_at(self, K: np.ndarray, pose_n: np.ndarray, size: int | None = None):
+        return object_crop(K, pose_n, up=self.frame.up, size=size or self.cfg.crop_size,
+                           fill=self.cfg.fill)
+
+    def _crop_image(self, image: np.ndarray, warp, pose_n: np.ndarray | None) -> np.ndarray:
+        """The crop; with `object_only` and a pose, grey outside the projected extent box
+        (widened by 10 % of its size)."""
+        crop = warp.warp(image)
+        if not self.cfg.object_only or pose_n is None:
+            return crop
+        uv = project_points(warp.K, warp.pose_to_crop(pose_n), self._box_corners)
+        lo, hi = uv.min(0), uv.max(0)
+        pad = 0.1 * (hi - lo)
+        (x0, y0), (x1, y1) = np.floor(lo - pad).astype(int), np.ceil(hi + pad).astype(int)
+        h, w = crop.shape[:2]
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(max(x1, 0), w), min(max(y1, 0), h)
+        out = np.full_like(crop, 128)
+        out[y0:y1, x0:x1] = crop[y0:y1, x0:x1]
+        return out
+
+    def _features(self, image: np.ndarray, warp, top_k: int, pose_n: np.ndarray | None = None):
+        mask = crop_disk_mask(warp, image.shape, 0.5 * warp.size * min(1.0, 1.15 * self.cfg.fill))
+        return self.xfeat.extract(self._crop_image(image, warp, pose_n), top_k=top_k,
+                                  threshold=self.cfg.threshold, mask=mask)
+
+    # -- hypotheses, verification, refinement -------------------------------------------------
+
+    def _solve(self, feats, warp, points: np.ndarray | None = None, pose_n=None,
+               radius: float | None = None, px: float | None = None,
+               iters: int | None = None):
+        """The pose by PnP (None: too few inliers) from the crop's features matched to the model
+        (to `points` only when given);
+        with `pose_n` and `radius`, only matches within `radius` crop px of the point's
+        projection under `pose_n` are kept."""
+        qi, pi = match_to_model(self.model, feats.descriptors, self.cfg.query_ratio, points)
+        if pose_n is not None and radius is not None and len(qi):
+            proj = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pi])
+            near = np.linalg.norm(proj - feats.keypoints[qi], axis=1) < radius
+            qi, pi = qi[near], pi[near]
+        pose_c, _ = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
+                        px=px or self.cfg.ransac_px, iters=iters or self.cfg.ransac_iters,
+                        min_inliers=self.cfg.min_inliers)
+        return None if pose_c is None else warp.pose_from_crop(pose_c)
+
+    def _visible_points(self, pose_n: np.ndarray) -> np.ndarray:
+        d = camera_center(pose_n)
+        d = d / (np.linalg.norm(d) + 1e-12)
+        near = np.flatnonzero(self.view_dirs @ d >= np.cos(np.radians(self.cfg.verify_views_deg)))
+        if len(near) == 0:
+            near = np.array([int(np.argmax(self.view_dirs @ d))])
+        return np.unique(self.model.point_of[np.isin(self.model.view_of, near)])
+
+    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+               seen: tuple | None = None) -> float:
+        """Share of the model points the pose should see whose dense descriptor agrees with
+        theirs (cosine above `verify_cos`).  The descriptors are read in `seen` = (warp,
+        features) of a crop already cut near the pose, else in a crop cut at the pose."""
+        if pose_n[2, 3] <= 0 or len(self.model) == 0:
+            return 0.0
+        pts = self._visible_points(pose_n)
+        if len(pts) == 0:
+            return 0.0
+        if seen is None or self.cfg.object_only:
+            warp = self._crop_at(K, pose_n)
+            desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
+        else:
+            warp, feats = seen
+            desc, scale = feats.dense, feats.scale
+        uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
+        q = sample_map(desc, uv / scale)
+        cos = np.einsum("ij,ij->i", q, self.model.point_descriptors[pts])
+        return float(np.mean(cos > self.cfg.verify_cos))
+
+    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray
+               ) -> tuple[list[np.ndarray], tuple | None]:
+        """The pose after each cascade stage, and the last stage's (warp, features): the crop
+        re-cut at the current pose, its keypoints matched to the model points that pose sees,
+        matches kept within the stage's radius of their point's projection, PnP with a
+        quarter of it."""
+        out, seen = [], None
+        radii, sizes = self._stages()
+        for r in radii:
+            warp = self._crop_at(K, pose_n)
+            feats = self._features(image, warp, self.cfg.query_keypoints, pose_n)
+            seen = (warp, feats)
+            if len(feats) and len(self.model):
+                new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
+                                     px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
+                if new is not None:
+                    pose_n = new
+            out.append(pose_n)
+        for size in sizes:
+            pose_n = self.featuremetric(image, K, pose_n, size)
+            out.append(pose_n)
+        return out, seen
+
+    def _stages(self) -> tuple[tuple[float, ...], tuple[int, ...]]:
+        """The PnP stages' radii and the featuremetric stages' crop sizes to run: the first
+        `options.stages` of them (all when None)."""
+        radii = tuple(self.cfg.stage_radii)
+        sizes = tuple(self.cfg.featuremetric_sizes) if self.cfg.featuremetric_iters else ()
+        n = self.options.stages
+        if n is None:
+            return radii, sizes
+        return radii[:n], sizes[:max(0, n - len(radii))]
+
+    def featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+                      size: int | None = None) -> np.ndarray:
+        """The pose that best aligns the visible model points' descriptors with the query's
+        dense XFeat map, in a crop cut at the pose (`features.featuremetric.align`)."""
+        pts = self._visible_points(pose_n)
+        if len(pts) < 6:
+            return pose_n
+        warp = self._crop_at(K, pose_n, size)
+        desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
+        K_map = np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ warp.K
+        pose_c = align(desc, K_map, warp.pose_to_crop(pose_n), self.model.points[pts],
+                       self.model.point_descriptors[pts],
+                       iters=self.cfg.featuremetric_iters,
+                       loss_scale=self.cfg.featuremetric_scale)
+        return warp.pose_from_crop(pose_c)
+
+    def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
+        """(centre px, sphere diameter px) of the object: the learned detector's peak its
+        selector verifies first, the template detector's refined best and its raw peaks."""
+        out = []
+        if self.learned is not None:
+            pipe, prep = self.learned.pipeline, self.learned.prepared
+            dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
+            if dets:
+                best, _ = pipe.verify(prep, image, K, dets)
+                out.append((best.center, best.scale * CROP_FILL * pipe.cfg.crop_size))
+        cands = self.detector.candidates(image, K)
+        found = self.detector.locate(image, K, cands=cands)
+        if found is not None:
+            out.append((found[1], found[2] * CROP_FILL * CROP_SIZE))
+        for _, centre, scale in cands[: self.cfg.proposals]:
+            out.append((centre, scale * CROP_FILL * CROP_SIZE))
+        return out
 
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
-        frame = self.prepared.frame
+        K = np.asarray(K, float)
+        image = np.asarray(image)
+        timing: dict[str, float] = {}
+        hyps = []
+        t = time.perf_counter()
         prior = self.options.prior_pose
-        prior_n = None if prior is None else np.stack([
-            frame.normalise_pose(p) for p in np.asarray(prior, float).reshape(-1, 3, 4)])
-        init_box, init_ms = None, {}
-        if prior_n is None and self.initialiser is not None:
-            first = self.initialiser.estimate(image, K)
-            init_ms = {f"template_{k}": v for k, v in first.timing_ms.items() if k != "total"}
-            if first.pose is None:
-                return PoseEstimate(None, 0.0, timing_ms=init_ms)
-            init_box = first.box
-            prior_n = np.stack([frame.normalise_pose(np.asarray(c.pose, float))
-                                for c in first.candidates])
-        out = self.pipeline.run(self.prepared, image, np.asarray(K, float),
-                                top_k=self.options.top_k, stages=self.options.stages,
-                                prior_pose=prior_n)
-        cands = out["candidates"]
-        best = cands[0]
-        det = out["detection"]
-        score = best.confidence if np.isfinite(best.confidence) else (
-            det.score if det is not None else 0.0)
-        timing = {**init_ms, **out["timing_ms"]}
-        if init_ms:
-            timing["total"] = timing["total"] + sum(init_ms.values())
-        return PoseEstimate(
-            pose=frame.denormalise_pose(best.pose),
-            score=float(score),
-            box=init_box if det is None else det.box(self.pipeline.cfg.crop_size),
-            candidates=[Candidate(frame.denormalise_pose(c.pose),
-                                  float(c.confidence if np.isfinite(c.confidence)
-                                        else c.select_logit), c.view) for c in cands],
-            timing_ms=timing,
-            stage_poses=[frame.denormalise_pose(p) for p in best.stage_poses],
-        )
+        if prior is not None:  # the caller's poses replace the proposals
+            props = []
+            for p in np.asarray(prior, float).reshape(-1, 3, 4):
+                pose_n = self.frame.normalise_pose(p)
+                hyps.append((self.verify(image, K, pose_n), pose_n))
+        else:
+            props = self._proposals(image, K)
+        timing["detect"] = (time.perf_counter() - t) * 1000.0
 
+        t = time.perf_counter()
+        s = self.cfg.crop_size
+        for centre, diam in props:
+            warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)
+            feats = self._features(image, warp, self.cfg.query_keypoints)
+            pose_n = self._solve(feats, warp)
+            if pose_n is not None:
+                hyps.append((self.verify(image, K, pose_n, (warp, feats)), pose_n))
+        timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
+        if not hyps:
+            timing["total"] = sum(timing.values())
+            return PoseEstimate(None, 0.0, timing_ms=timing)
 
-@register("cascade")
-class OnnxCascadeEstimator(CascadeEstimator):
-    @classmethod
-    def check_ready(cls) -> None:
-        """Load (and verify) the bundled models; raises with the reason when they are unusable."""
-        with _lock:
-            onnx_runners(str(model_dir()), None, False)
-
-    @classmethod
-    def prepared_key(cls) -> str:
-        """The feature network's sha256 (16 hex digits) from the model manifest: every kept
-        map comes from it ("none" when the manifest cannot be read)."""
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            doc = json.loads((model_dir() / "manifest.json").read_text())
-            return str(doc["files"]["features"]["sha256"])[:16]
-        return "none"
-
-    def make_runners(self) -> StageRunners:
-        p = self.params
-        with _lock:
-            return onnx_runners(str(model_dir()), p.threads, p.spinning, p.arena)
-
-    def rotations_deg(self) -> tuple[float, ...]:
-        return self.runners.manifest.rotations_deg
+        t = time.perf_counter()
+        hyps.sort(key=lambda h: -h[0])
+        cands = []
+        for score0, pose0 in hyps[: self.options.top_k]:
+            stages, seen = self.refine(image, K, pose0)
+            score = self.verify(image, K, stages[-1], seen)
+            if score < score0:
+                stages, score = [pose0] * len(stages), score0
+            cands.append((score, [pose0, *stages]))
+        cands.sort(key=lambda c: -c[0])
+        timing["refine"] = (time.perf_counter() - t) * 1000.0
+        timing["total"] = sum(timing.values())
+        score, stages = cands[0]
+        candidates = [Candidate(self.frame.denormalise_pose(c[1][-1]), c[0]) for c in cands]
+        if score < self.cfg.min_score:  # the candidates are kept for the caller to inspect
+            return PoseEstimate(None, score, candidates=candidates, timing_ms=timing)
+        pose_n = stages[-1]
+        pose = self.frame.denormalise_pose(pose_n)
+        return PoseEstimate(pose, score, projected_box(K, pose_n, self.corners), candidates,
+                            timing, [self.frame.denormalise_pose(p) for p in stages])

@@ -326,15 +326,22 @@ class NearestViewEstimator(Estimator):
 
     # -- public -------------------------------------------------------------------------------
 
-    def locate(self, image: np.ndarray, K: np.ndarray, timing: dict[str, float] | None = None):
+    def candidates(self, image: np.ndarray, K: np.ndarray):
+        """The template detector's top candidates [(score, centre_px, scale)]."""
+        image = np.asarray(image)
+        return self._detect(image, _gray(image), np.asarray(K, float))
+
+    def locate(self, image: np.ndarray, K: np.ndarray, timing: dict[str, float] | None = None,
+               cands=None):
         """(similarities (views x angles,), centre px, scale) of the best detection after the
-        local search, or None when nothing was detected; `timing` gets detect / select ms."""
+        local search, or None when nothing was detected; `timing` gets detect / select ms.
+        `cands`: `candidates(image, K)` when already computed."""
         K = np.asarray(K, float)
         image = np.asarray(image)
         timing = {} if timing is None else timing
         t = time.perf_counter()
-        gray = _gray(image)
-        cands = self._detect(image, gray, K)
+        if cands is None:
+            cands = self.candidates(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
         if not cands:
             return None

@@ -268,20 +268,17 @@ def match_to_model(model: SparseModel, descriptors: np.ndarray, ratio: float,
     keep = np.ones(len(model.point_of), bool) if points is None else np.isin(model.point_of,
                                                                               points)
     obs_pid = model.point_of[keep]
-    n, P = len(descriptors), len(np.unique(obs_pid))
-    if n == 0 or P < 2:
+    n = len(descriptors)
+    if n == 0 or len(np.unique(obs_pid)) < 2:
         return np.zeros(0, int), np.zeros(0, int)
-    sim = descriptors @ model.descriptors[keep].T  # (n, M)
-    order = np.argsort(obs_pid, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(obs_pid[order]) != 0])
-    pids = obs_pid[order][starts]
-    per_point = np.maximum.reduceat(sim[:, order], starts, axis=1)  # (n, P)
-    best = np.argmax(per_point, 1)
+    sim = model.descriptors[keep] @ descriptors.T  # (M, n)
     rows = np.arange(n)
-    s1 = per_point[rows, best]
-    s2 = np.partition(per_point, P - 2, axis=1)[:, P - 2]
+    best = np.argmax(sim, 0)
+    s1, pid = sim[best, rows], obs_pid[best]
+    # the best observation of any other point
+    s2 = np.where(obs_pid[:, None] == pid[None, :], -2.0, sim).max(0)
     ok = (2.0 - 2.0 * s1) < ratio ** 2 * (2.0 - 2.0 * s2)
-    return rows[ok], pids[best[ok]]
+    return rows[ok], pid[ok]
 
 
 def reprojection_errors(K: np.ndarray, pose: np.ndarray, X: np.ndarray,

@@ -48,7 +48,7 @@ def _bilinear(dense: np.ndarray, uv: np.ndarray):
     """Corner values and weights of bilinear sampling of a (C, h, w) stride-8 map at
     resized-image pixels `uv` (XFeat's grid: grid_sample, align_corners=False)."""
     c, h, w = dense.shape
-    uv = np.where(np.isfinite(uv), uv, -1e6)  # points behind the camera fall outside
+    uv = np.where(np.isfinite(uv), np.clip(uv, -1e6, 1e6), -1e6)  # far off: outside
     x = uv[:, 0] / STRIDE - 0.5 + 0.5 / STRIDE
     y = uv[:, 1] / STRIDE - 0.5 + 0.5 / STRIDE
     inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)

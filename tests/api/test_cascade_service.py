@@ -20,7 +20,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def cascade_server(tmp_path_factory):
     d = tmp_path_factory.mktemp("cascade")
-    server = Server(d / "store", d, env={"CAS6D_ESTIMATOR": "cascade", "CAS6D_THREADS": "1"})
+    server = Server(d / "store", d, env={"CAS6D_ESTIMATOR": "learned-cascade",
+                                         "CAS6D_THREADS": "1"})
     server.start(timeout=120)
     yield server
     server.stop()
@@ -36,7 +37,7 @@ def _pose(client, object_id, ann):
 def test_cascade_prepared_support_survives_restart(cascade_server, lmo_ape):
     data, files = lmo_ape.upload_parts()
     with cascade_server.client() as c:
-        assert c.get("/version").json()["estimator"] == "cascade"
+        assert c.get("/version").json()["estimator"] == "learned-cascade"
         models = c.get("/version").json()["models"]
         assert models and "refiner_stage3" in models
         r = c.post("/objects", data=data, files=files)

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.slow
 def runners():
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
-    from service.estimators.cascade import MODEL_DIR
+    from service.estimators.learned_cascade import MODEL_DIR
 
     return OnnxRunners(load_manifest(MODEL_DIR), threads=2)
 
@@ -61,7 +61,7 @@ def test_lmo_tables_take_the_held_out_queries_with_skip():
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
     from service.datasets.bop import prepare_task
-    from service.estimators.cascade import MODEL_DIR
+    from service.estimators.learned_cascade import MODEL_DIR
 
     runners = OnnxRunners(load_manifest(MODEL_DIR), threads=2)
     ((obj, task, _prep, _pipe),) = _lmo_objects(runners, str(LMO), [12], 16, 2, skip=50)

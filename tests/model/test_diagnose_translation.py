@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.slow, needs_lmo]
 def runners():
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
-    from service.estimators.cascade import MODEL_DIR
+    from service.estimators.learned_cascade import MODEL_DIR
 
     return OnnxRunners(load_manifest(MODEL_DIR), threads=2)
 

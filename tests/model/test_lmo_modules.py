@@ -66,7 +66,7 @@ def test_box_search_frames_the_object_better():
     puncher), the centre within 0.1 diameter 80 -> 90 % and 100 -> 100 %."""
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
-    from service.estimators.cascade import MODEL_DIR
+    from service.estimators.learned_cascade import MODEL_DIR
 
     rows = framing_report(OnnxRunners(load_manifest(MODEL_DIR), threads=2), str(LMO), (5, 12),
                           SHOTS, LIMIT)

@@ -16,7 +16,7 @@ from service import geometry as g  # noqa: E402
 from service.cascade import CascadePipeline, prepare_support  # noqa: E402
 from service.cascade.manifest import load_manifest  # noqa: E402
 from service.cascade.onnx_runners import OnnxRunners  # noqa: E402
-from service.estimators.cascade import MODEL_DIR  # noqa: E402
+from service.estimators.learned_cascade import MODEL_DIR  # noqa: E402
 from tests.shared_data import LMO  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not LMO.exists(), reason="needs LM-O")]

@@ -1,8 +1,10 @@
-"""The feature cascade on real photos (DTU scan 24, 16 posed views), and its kept
-preparation: saved, loaded and used without rebuilding, with the same poses."""
+"""The default cascade on real photos (DTU scan 24, 16 posed views): poses, the per-query
+`top_k` / `stages` options and `min_score`, and its kept preparation: saved, loaded and
+used without rebuilding, with the same poses."""
 
 from __future__ import annotations
 
+import copy
 import io
 
 import numpy as np
@@ -10,7 +12,7 @@ import pytest
 
 from service.datasets import dtu
 from service.estimators import EstimatorOptions, build_estimator
-from service.estimators.feature_cascade import FeaturePrepared
+from service.estimators.cascade import FeaturePrepared
 from service.evaluate import dtu_queries, score_estimate
 from service.support import read_image
 from tests.shared_data import DTU, needs_dtu
@@ -30,7 +32,7 @@ def dtu_case():
 
 def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     support, queries, target = dtu_case
-    est = build_estimator("feature-cascade", support)
+    est = build_estimator("cascade", support)
     assert len(est.model) > 200  # triangulated points inside the extent box
     box = est._box()
     assert np.all(est.model.points >= box[0]) and np.all(est.model.points <= box[1])
@@ -40,7 +42,15 @@ def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     # 8 first queries measured: ADD 87.5 %, median rotation error 2.9 degrees
     assert sum(s["add01"] for s in scores) >= 4
     assert np.median([s["rot_err_deg"] for s in scores]) < 6.0
-    assert all(r.found and len(r.stage_poses) == 5 for r in results)  # start, 3 stages, align
+    # start, the PnP stage and the two featuremetric stages
+    assert all(r.found and len(r.stage_poses) == 4 for r in results)
+    assert all(len(r.candidates) == 3 for r in results)  # top_k = 3 refined
+
+    q = queries[0]
+    short = copy.copy(est)
+    short.options = EstimatorOptions(top_k=1, stages=1)
+    r = short.estimate(read_image(q.image_path), q.K)
+    assert len(r.candidates) == 1 and len(r.stage_poses) == 2
 
     buf = io.BytesIO()
     est.save_prepared(buf)
@@ -48,13 +58,18 @@ def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     kept = type(est).load_prepared(buf)
     assert isinstance(kept, FeaturePrepared)
     np.testing.assert_array_equal(kept.model.points, est.model.points)
-    again = build_estimator("feature-cascade", support, EstimatorOptions(prepared=kept))
+    again = build_estimator("cascade", support, EstimatorOptions(prepared=kept))
     assert again.model is kept.model  # used, not rebuilt
-    q = queries[0]
     r = again.estimate(read_image(q.image_path), q.K)
     np.testing.assert_allclose(r.pose, results[0].pose, atol=1e-6)
 
+    # below min_score the object is not found, and the candidates are still given
+    strict = build_estimator("cascade", support, EstimatorOptions(
+        prepared=kept, extra={"min_score": 0.99}))
+    r = strict.estimate(read_image(q.image_path), q.K)
+    assert not r.found and r.box is None and r.score < 0.99 and r.candidates
+
     # a preparation made with other model-building options is not used
-    other = build_estimator("feature-cascade", support, EstimatorOptions(
+    other = build_estimator("cascade", support, EstimatorOptions(
         prepared=kept, extra={"reproj_px": 1.5}))
     assert other.model is not kept.model
