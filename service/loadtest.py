@@ -253,13 +253,11 @@ def run(args: argparse.Namespace) -> dict:
     replicas: list[Replica] = []
     phases: list[Phase] = []
     try:
-        replicas.append(Replica(store, env, work))
-        replicas[0].wait_ready()
+        replicas += [Replica(store, env, work) for _ in range(2)]  # started together
+        for r in replicas:
+            r.wait_ready()
         _upload(replicas[0].url, manifest, images)
-        for n in (1, 2):
-            if len(replicas) < n:
-                replicas.append(Replica(store, env, work))
-                replicas[-1].wait_ready()
+        for n in (1, 2):  # the second replica idles during the 1-replica phases
             urls = [r.url for r in replicas[:n]]
             for u in urls:  # each replica prepares the object once (from the store)
                 asyncio.run(_warm(u, q, args.timeout))

@@ -366,6 +366,7 @@ def test_pose_prior_pose_reaches_estimator(fake, lmo_ape):
     assert np.allclose(np.asarray(r.json()["pose"]["matrix"])[:3], prior)
 
 
+@pytest.mark.parametrize("fake_server", ["directory"], indirect=True)  # store-independent
 def test_work_queue_full_503(fake_server, lmo_ape):
     """threads=1, queue_size=1: with 4 slow queries at once, some get 503 + Retry-After."""
     a = lmo_ape.queries[0]

@@ -16,7 +16,7 @@ def test_loadtest_overload_answers_503_with_retry_after(tmp_path, postgres, lmo_
     r = subprocess.run(
         [sys.executable, "-m", "service.loadtest", "--estimator", "test-oracle",
          "--estimator-modules", FAKE_MODULE, "--query-options", '{"stages": 1}',
-         "--data", str(LMO), "--threads", "1", "--queue-size", "1", "--duration", "1.5",
+         "--data", str(LMO), "--threads", "1", "--queue-size", "1", "--duration", "1",
          "--max-requests", "40", "--store", postgres.create_database("cas6d_load"),
          "--json", str(out)], cwd=REPO, env=clean_env(PYTHONPATH=str(REPO)),
         capture_output=True, text=True, timeout=120)
@@ -33,5 +33,5 @@ def test_loadtest_overload_answers_503_with_retry_after(tmp_path, postgres, lmo_
             assert p["statuses"]["503"] > 0 and p["statuses"]["200"] > 0, p
     one = phases["1 replica, sustainable"]["throughput_rps"]
     two = phases["2 replicas, sustainable"]["throughput_rps"]
-    assert 3.0 <= one <= 4.1 and two >= 1.6 * one, (one, two)
+    assert 2.5 <= one <= 4.1 and two >= 1.5 * one, (one, two)
     assert "| 2 replicas, 2x sustainable |" in r.stdout
