@@ -26,6 +26,7 @@ import asyncio
 import json
 import os
 import platform
+import shutil
 import signal
 import socket
 import subprocess
@@ -252,6 +253,7 @@ def run(args: argparse.Namespace) -> dict:
     q.options = args.query_options
     replicas: list[Replica] = []
     phases: list[Phase] = []
+    finished = False
     try:
         replicas += [Replica(store, env, work) for _ in range(2)]  # started together
         for r in replicas:
@@ -274,11 +276,16 @@ def run(args: argparse.Namespace) -> dict:
                                            "open", round(rate, 2), None), out, t))
             print(json.dumps(asdict(phases[-2])), json.dumps(asdict(phases[-1])), sep="\n",
                   flush=True)
+        finished = True
     finally:
         for r in replicas:
             r.stop()
         if pg is not None:
             pg.stop()
+        if finished:
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            print(f"the replicas' logs are in {work}", file=sys.stderr)
     failures = sum(sum(p.failures.values()) for p in phases)
     return {
         "command": "python -m service.loadtest " + " ".join(sys.argv[1:]),
