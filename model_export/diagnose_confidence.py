@@ -15,8 +15,8 @@ queries, 32 shots, run with `min_score=0` so every pose is kept), split into cor
   the query's intrinsics);
 - `dtu`: DTU scan 24 photos (resized to 640x480 with their intrinsics scaled).
 
-For every threshold the table gives the share of correct poses kept and of negatives
-refused; the chosen default is the highest threshold that keeps `--keep` of the correct
+For every threshold (steps of 0.05) the table gives the share of correct poses kept and of
+negatives refused; the chosen default is the highest one that keeps `--keep` of the correct
 poses.  Only LM-O's ground truth is read (to paint the box and to label positives);
 nothing is trained.
 """
@@ -98,9 +98,8 @@ def table(scores: dict[str, list[float]], keep: float) -> tuple[str, float]:
         r = [np.mean(np.asarray(scores[k]) < t) * 100 for k in ("wrong", "masked",
                                                                  "background", "dtu")]
         lines.append(f"| {t:.2f} | " + " | ".join(f"{v:.1f}" for v in [*c, *r]) + " |")
-    correct = np.sort(np.asarray(scores["correct"]))
-    chosen = float(np.floor(correct[int(np.floor((1 - keep) * len(correct)))] * 100) / 100)
-    return "\n".join(lines), chosen
+    kept = [t for t in ts if np.mean(np.asarray(scores["correct"]) >= t) >= keep]
+    return "\n".join(lines), float(max(kept))
 
 
 def main(argv=None) -> int:

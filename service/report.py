@@ -91,7 +91,7 @@ def plan(args) -> list[tuple[str, str, str, list[str]]]:
         name, opts = parse_spec(args.ablation_estimator)
         abl = [*lmo, "--estimator", name, *opts, "--shots", "32", "--limit",
                str(args.ablation_limit)]
-        for k in (1, 2, 3, 5):
+        for k in (1, 3, 5):
             jobs.append(("ablation", f"K = {k}", f"abl_k{k}", [*abl, "--top-k", str(k)]))
         for st in (0, 1, 2):
             jobs.append(("ablation", f"stages = {st}", f"abl_stages{st}",
@@ -106,8 +106,14 @@ def run_all(args) -> dict:
 
     jobs = plan(args)
     env = {"OMP_NUM_THREADS": "1"} if args.jobs > 1 else None
+    # the longest runs first, so the pool ends together
+    first = {"heldout": 0, "main": 1, "ablation": 2, "cape": 3, "dtu": 4}
+    order = sorted(range(len(jobs)), key=lambda i: first[jobs[i][0]])
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        done = list(pool.map(lambda j: run_eval(j[2], j[3], args.runs, args.reuse, env), jobs))
+        runs = pool.map(lambda i: run_eval(jobs[i][2], jobs[i][3], args.runs, args.reuse, env),
+                        order)
+        ran = dict(zip(order, runs, strict=True))
+    done = [ran[i] for i in range(len(jobs))]
     res: dict = {"main": {}, "heldout": {}, "ablation": {}, "dtu": ([], []), "cape": ([], [])}
     for (section, label, _, _), (rows, recs) in zip(jobs, done, strict=True):
         if section != "ablation":

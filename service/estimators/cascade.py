@@ -133,11 +133,11 @@ class FeatureCascadeOptions(EstimatorParams):
                                                  "featuremetric stage after the PnP stages")
     featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
                                        "featuremetric residuals (descriptor units)")
-    object_only: bool = Field(False, description="grey every crop cut at a known pose "
+    object_only: bool = Field(True, description="grey every crop cut at a known pose "
                               "(support views, candidates) outside the object's projected "
                               "extent box, so descriptors read the object, not its "
                               "surroundings")
-    min_score: float = Field(0.0, ge=0, le=1, description="the best candidate's verification "
+    min_score: float = Field(0.3, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
     threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
@@ -198,6 +198,8 @@ class FeatureCascadeEstimator(Estimator):
                 prepared=None if kept is None else kept.learned))
         self.corners = extent_corners(support)
         self.frame = support.frame
+        # the model points' box (the extent widened by `box_margin`), else the cube
+        # inscribed in the sphere
         box = self._box()
         self._box_corners = self.corners if box is None else np.array(
             [[x, y, z] for x in (box[0][0], box[1][0]) for y in (box[0][1], box[1][1])
@@ -281,8 +283,9 @@ class FeatureCascadeEstimator(Estimator):
                            fill=self.cfg.fill)
 
     def _crop_image(self, image: np.ndarray, warp, pose_n: np.ndarray | None) -> np.ndarray:
-        """The crop; with `object_only` and a pose, grey outside the projected extent box
-        (widened by 10 % of its size)."""
+        """The crop; with `object_only` and a pose, grey outside the projected box of the
+        model points widened by 10 % of its size (a ring of surroundings is kept: a mask
+        edge right at the box pins the alignment to the pose it was cut at)."""
         crop = warp.warp(image)
         if not self.cfg.object_only or pose_n is None:
             return crop
@@ -450,6 +453,9 @@ class FeatureCascadeEstimator(Estimator):
         cands = []
         for score0, pose0 in hyps[: self.options.top_k]:
             stages, seen = self.refine(image, K, pose0)
+            if not stages:  # stages = 0: the hypothesis as it is
+                cands.append((score0, [pose0]))
+                continue
             score = self.verify(image, K, stages[-1], seen)
             if score < score0:
                 stages, score = [pose0] * len(stages), score0
