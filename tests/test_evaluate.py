@@ -185,3 +185,36 @@ def test_cli_bop_end_to_end(tmp_path):
     assert len(lines) == 3 and all(x["found"] and x["object"] == 1 for x in lines)
     assert "| object | shots |" in res.stdout and "oracle-test" in res.stdout
     assert "3/3" in res.stderr  # progress bar
+
+
+def test_grey_outside_keeps_only_the_box():
+    img = np.arange(20 * 30 * 3, dtype=np.uint8).reshape(20, 30, 3)
+    out = ev.grey_outside(img, np.array([4.2, 5.0, 10.0, 12.5]))
+    np.testing.assert_array_equal(out[5:13, 4:10], img[5:13, 4:10])
+    keep = np.zeros((20, 30), bool)
+    keep[5:13, 4:10] = True
+    assert np.all(out[~keep] == 128)
+    # a box partly outside the photo keeps what lies inside
+    out = ev.grey_outside(img, np.array([-5.0, -5.0, 3.0, 40.0]))
+    np.testing.assert_array_equal(out[:, :3], img[:, :3])
+    assert np.all(out[:, 3:] == 128)
+
+
+@needs_lmo
+def test_grey_outside_queries_keep_the_true_extent_box(monkeypatch):
+    """With `grey`, each query is painted outside its object's true projected extent box
+    (the estimator sees that photo), and the box holds the object's projected centre."""
+    seen = []
+
+    def record(estimator, queries, target, **kw):
+        seen.extend(queries)
+        return []
+
+    monkeypatch.setattr(ev, "evaluate_queries", record)
+    monkeypatch.setattr(ev, "summarise", lambda records, **keys: {})
+    ev.evaluate_bop_object(LMO, 2, 1, 16, "nearest-view", limit=3, grey=True)
+    assert len(seen) == 3
+    for q in seen:
+        c = q.K @ q.pose_gt[:, 3]
+        c = c[:2] / c[2]  # the object frame's origin, inside its extent box
+        assert q.keep_box[0] < c[0] < q.keep_box[2] and q.keep_box[1] < c[1] < q.keep_box[3]
