@@ -47,6 +47,19 @@ T = TypeVar("T")
 KEY_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def checked_id(manifest: dict, images: dict[str, bytes]) -> str:
+    """The manifest's object id, once it is a valid id and every view has its image;
+    raises StoreError otherwise (the checks every store makes before a `put`)."""
+    oid = manifest["id"]
+    if not ID_RE.match(oid):
+        raise StoreError(f"invalid object id {oid!r}")
+    missing = [v["image"] for v in manifest["views"] if v["image"] not in images]
+    if missing:
+        raise StoreError(f"no image for views {missing[:5]}")
+    return oid
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS objects (
     id TEXT PRIMARY KEY,
@@ -223,13 +236,8 @@ class FilesystemStore(ObjectStore):
     # ----------------------------------------------------------------------------- api
     def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
             replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
-        oid = manifest["id"]
-        if not ID_RE.match(oid):
-            raise StoreError(f"invalid object id {oid!r}")
+        oid = checked_id(manifest, images)
         names = [v["image"] for v in manifest["views"]]
-        missing = [n for n in names if n not in images]
-        if missing:
-            raise StoreError(f"no image for views {missing[:5]}")
         with self._writer(oid):
             existing = self.get(oid)
             if existing is not None and not replace:

@@ -48,7 +48,7 @@ from .base import (
     StoreError,
     StoreUnavailable,
 )
-from .filesystem import ID_RE, KEY_RE, utc_now
+from .filesystem import ID_RE, KEY_RE, checked_id, utc_now
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -253,13 +253,8 @@ class PostgresStore(ObjectStore):
 
     def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
             replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
-        oid = manifest["id"]
-        if not ID_RE.match(oid):
-            raise StoreError(f"invalid object id {oid!r}")
+        oid = checked_id(manifest, images)
         names = [v["image"] for v in manifest["views"]]
-        missing = [n for n in names if n not in images]
-        if missing:
-            raise StoreError(f"no image for views {missing[:5]}")
         version = f"{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
 
         def write(conn: psycopg.Connection) -> tuple[ObjectRecord, bool]:
