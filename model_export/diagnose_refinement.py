@@ -64,7 +64,7 @@ def run(root, objects, shots: int, limit: int, skip: int, rot_deg: float, depth:
             image = read_image(q.image_path)
             gt_n = frame.normalise_pose(q.pose_gt)
             start = perturb(gt_n, rng, rot_deg, depth, shift)
-            pnp_stages, _ = feat.refine(image, q.K, start)
+            pnp_stages = feat.refine(image, q.K, start)
             pnp_only = pnp_stages[len(feat.cfg.stage_radii) - 1]
             learned.options = EstimatorOptions(prior_pose=frame.denormalise_pose(start)[None])
             poses = {

@@ -36,7 +36,7 @@ import numpy as np
 from . import metrics
 from .estimators import Estimator, EstimatorOptions, PoseEstimate, build_estimator
 from .estimators.base import OptionsError, validate_options
-from .geometry import ObjectFrame, camera_centers, project_points, sphere_box
+from .geometry import ObjectFrame, camera_centers, grey_outside_box, project_points, sphere_box
 from .support import SupportSet, read_image
 
 _SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -52,15 +52,6 @@ class EvalQuery:
     box_gt_model: np.ndarray | None = None  # gt box of the projected model points
     meta: dict = field(default_factory=dict)
     keep_box: np.ndarray | None = None  # when set, the photo outside this box is painted grey
-
-
-def grey_outside(image: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """The photo with everything outside `box` [x0, y0, x1, y1] (pixels) painted mid-grey."""
-    x0, y0 = np.maximum(np.floor(box[:2]).astype(int), 0)
-    x1, y1 = np.ceil(box[2:]).astype(int)
-    out = np.full_like(image, 128)
-    out[y0:max(y1, y0), x0:max(x1, x0)] = image[y0:max(y1, y0), x0:max(x1, x0)]
-    return out
 
 
 @dataclass
@@ -194,7 +185,7 @@ def evaluate_queries(estimator: Estimator, queries: Sequence[EvalQuery], target:
     for q in queries:
         image = read_image(q.image_path)
         if q.keep_box is not None:
-            image = grey_outside(image, q.keep_box)
+            image = grey_outside_box(image, q.keep_box)
         err = None
         t0 = time.perf_counter()
         try:

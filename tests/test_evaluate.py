@@ -187,15 +187,17 @@ def test_cli_bop_end_to_end(tmp_path):
     assert "3/3" in res.stderr  # progress bar
 
 
-def test_grey_outside_keeps_only_the_box():
+def test_grey_outside_box_keeps_only_the_box():
+    from service.geometry import grey_outside_box
+
     img = np.arange(20 * 30 * 3, dtype=np.uint8).reshape(20, 30, 3)
-    out = ev.grey_outside(img, np.array([4.2, 5.0, 10.0, 12.5]))
+    out = grey_outside_box(img, np.array([4.2, 5.0, 10.0, 12.5]))
     np.testing.assert_array_equal(out[5:13, 4:10], img[5:13, 4:10])
     keep = np.zeros((20, 30), bool)
     keep[5:13, 4:10] = True
     assert np.all(out[~keep] == 128)
     # a box partly outside the photo keeps what lies inside
-    out = ev.grey_outside(img, np.array([-5.0, -5.0, 3.0, 40.0]))
+    out = grey_outside_box(img, np.array([-5.0, -5.0, 3.0, 40.0]))
     np.testing.assert_array_equal(out[:, :3], img[:, :3])
     assert np.all(out[:, 3:] == 128)
 

@@ -66,6 +66,7 @@ from ..geometry import (
     camera_center,
     camera_centers,
     crop_disk_mask,
+    grey_outside_box,
     object_crop,
     project_points,
     ray_crop,
@@ -133,10 +134,6 @@ class FeatureCascadeOptions(EstimatorParams):
                                                  "featuremetric stage after the PnP stages")
     featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
                                        "featuremetric residuals (descriptor units)")
-    object_only: bool = Field(True, description="grey every crop cut at a known pose "
-                              "(support views, candidates) outside the object's projected "
-                              "extent box, so descriptors read the object, not its "
-                              "surroundings")
     min_score: float = Field(0.3, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
@@ -214,7 +211,7 @@ class FeatureCascadeEstimator(Estimator):
 
     _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
                      "min_pair_deg", "max_pair_deg", "ratio", "epipolar_px", "reproj_px",
-                     "box_margin", "min_views", "object_only")
+                     "box_margin", "min_views")
 
     def _build_settings(self) -> str:
         """The options the sparse model depends on, as kept with it."""
@@ -283,21 +280,17 @@ class FeatureCascadeEstimator(Estimator):
                            fill=self.cfg.fill)
 
     def _crop_image(self, image: np.ndarray, warp, pose_n: np.ndarray | None) -> np.ndarray:
-        """The crop; with `object_only` and a pose, grey outside the projected box of the
-        model points widened by 10 % of its size (a ring of surroundings is kept: a mask
-        edge right at the box pins the alignment to the pose it was cut at)."""
+        """The crop; cut at a pose (a support view's, a candidate's), grey outside the
+        projected box of the model points widened by 10 % of its size, so the descriptors
+        read the object and a ring around it (a mask edge right at the box would pin the
+        alignment to the pose it was cut at)."""
         crop = warp.warp(image)
-        if not self.cfg.object_only or pose_n is None:
+        if pose_n is None:
             return crop
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self._box_corners)
         lo, hi = uv.min(0), uv.max(0)
         pad = 0.1 * (hi - lo)
-        (x0, y0), (x1, y1) = np.floor(lo - pad).astype(int), np.ceil(hi + pad).astype(int)
-        h, w = crop.shape[:2]
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(max(x1, 0), w), min(max(y1, 0), h)
-        out = np.full_like(crop, 128)
-        out[y0:y1, x0:x1] = crop[y0:y1, x0:x1]
-        return out
+        return grey_outside_box(crop, np.r_[lo - pad, hi + pad])
 
     def _features(self, image: np.ndarray, warp, top_k: int, pose_n: np.ndarray | None = None):
         mask = crop_disk_mask(warp, image.shape, 0.5 * warp.size * min(1.0, 1.15 * self.cfg.fill))
@@ -331,39 +324,31 @@ class FeatureCascadeEstimator(Estimator):
             near = np.array([int(np.argmax(self.view_dirs @ d))])
         return np.unique(self.model.point_of[np.isin(self.model.view_of, near)])
 
-    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
-               seen: tuple | None = None) -> float:
-        """Share of the model points the pose should see whose dense descriptor agrees with
-        theirs (cosine above `verify_cos`).  The descriptors are read in `seen` = (warp,
-        features) of a crop already cut near the pose, else in a crop cut at the pose."""
+    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) -> float:
+        """Share of the model points the pose should see whose dense descriptor, in a crop
+        cut at the pose, agrees with theirs (cosine above `verify_cos`)."""
         if pose_n[2, 3] <= 0 or len(self.model) == 0:
             return 0.0
         pts = self._visible_points(pose_n)
         if len(pts) == 0:
             return 0.0
-        if seen is None or self.cfg.object_only:
-            warp = self._crop_at(K, pose_n)
-            desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
-        else:
-            warp, feats = seen
-            desc, scale = feats.dense, feats.scale
+        warp = self._crop_at(K, pose_n)
+        desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
         q = sample_map(desc, uv / scale)
         cos = np.einsum("ij,ij->i", q, self.model.point_descriptors[pts])
         return float(np.mean(cos > self.cfg.verify_cos))
 
-    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray
-               ) -> tuple[list[np.ndarray], tuple | None]:
-        """The pose after each cascade stage, and the last stage's (warp, features): the crop
-        re-cut at the current pose, its keypoints matched to the model points that pose sees,
-        matches kept within the stage's radius of their point's projection, PnP with a
-        quarter of it."""
-        out, seen = [], None
+    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) -> list[np.ndarray]:
+        """The pose after each cascade stage.  A PnP stage re-cuts the crop at the current
+        pose, matches its keypoints to the model points that pose sees, keeps the matches
+        within the stage's radius of their point's projection and solves PnP with a quarter
+        of it; a featuremetric stage aligns the dense descriptors (`featuremetric`)."""
+        out = []
         radii, sizes = self._stages()
         for r in radii:
             warp = self._crop_at(K, pose_n)
             feats = self._features(image, warp, self.cfg.query_keypoints, pose_n)
-            seen = (warp, feats)
             if len(feats) and len(self.model):
                 new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
                                      px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
@@ -373,7 +358,7 @@ class FeatureCascadeEstimator(Estimator):
         for size in sizes:
             pose_n = self.featuremetric(image, K, pose_n, size)
             out.append(pose_n)
-        return out, seen
+        return out
 
     def _stages(self) -> tuple[tuple[float, ...], tuple[int, ...]]:
         """The PnP stages' radii and the featuremetric stages' crop sizes to run: the first
@@ -442,7 +427,7 @@ class FeatureCascadeEstimator(Estimator):
             feats = self._features(image, warp, self.cfg.query_keypoints)
             pose_n = self._solve(feats, warp)
             if pose_n is not None:
-                hyps.append((self.verify(image, K, pose_n, (warp, feats)), pose_n))
+                hyps.append((self.verify(image, K, pose_n), pose_n))
         timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
         if not hyps:
             timing["total"] = sum(timing.values())
@@ -452,11 +437,11 @@ class FeatureCascadeEstimator(Estimator):
         hyps.sort(key=lambda h: -h[0])
         cands = []
         for score0, pose0 in hyps[: self.options.top_k]:
-            stages, seen = self.refine(image, K, pose0)
+            stages = self.refine(image, K, pose0)
             if not stages:  # stages = 0: the hypothesis as it is
                 cands.append((score0, [pose0]))
                 continue
-            score = self.verify(image, K, stages[-1], seen)
+            score = self.verify(image, K, stages[-1])
             if score < score0:
                 stages, score = [pose0] * len(stages), score0
             cands.append((score, [pose0, *stages]))

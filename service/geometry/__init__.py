@@ -15,7 +15,7 @@ from .crops import (
     sphere_box,
     sub_crop,
 )
-from .extent import GREY, box_corners, grey_outside, hull_mask, scaled_box
+from .extent import GREY, box_corners, grey_outside, grey_outside_box, hull_mask, scaled_box
 from .initial_pose import initial_pose
 from .normalisation import ObjectFrame, camera_centers, estimate_up
 from .poses import (
@@ -68,6 +68,7 @@ __all__ = [
     "fundamental_matrix",
     "focal_along_ray",
     "grey_outside",
+    "grey_outside_box",
     "hull_mask",
     "inplane_angle",
     "initial_pose",

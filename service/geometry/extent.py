@@ -57,3 +57,13 @@ def grey_outside(image: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.
     out = np.full_like(image, value)
     out[keep] = image[keep]
     return out
+
+
+def grey_outside_box(image: np.ndarray, box: np.ndarray, value: int = GREY) -> np.ndarray:
+    """A copy of `image` with every pixel outside `box` [x0, y0, x1, y1] (pixels) set to
+    `value`."""
+    x0, y0 = np.maximum(np.floor(box[:2]).astype(int), 0)
+    x1, y1 = np.ceil(box[2:]).astype(int)
+    out = np.full_like(image, value)
+    out[y0:max(y1, y0), x0:max(x1, x0)] = image[y0:max(y1, y0), x0:max(x1, x0)]
+    return out
