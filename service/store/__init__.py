@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from .base import (
+    STATUSES,
+    ObjectChanged,
     ObjectExists,
     ObjectNotFound,
     ObjectRecord,
@@ -35,5 +37,6 @@ def open_store(backend: str, location: str | Path, *, timeout_s: float = 5.0) ->
     raise ValueError(f"unknown store backend {backend!r}")
 
 
-__all__ = ["FilesystemStore", "ObjectExists", "ObjectNotFound", "ObjectRecord", "ObjectStore",
-           "StoreError", "StoreUnavailable", "StoredObject", "open_store"]
+__all__ = ["STATUSES", "FilesystemStore", "ObjectChanged", "ObjectExists", "ObjectNotFound",
+           "ObjectRecord", "ObjectStore", "StoreError", "StoreUnavailable", "StoredObject",
+           "open_store"]

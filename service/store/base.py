@@ -30,6 +30,25 @@ class ObjectNotFound(StoreError):
         self.object_id = object_id
 
 
+class ObjectChanged(StoreError):
+    """A write made for one version of an object found another version, or none, stored."""
+
+    def __init__(self, object_id: str, version: str) -> None:
+        super().__init__(f"object {object_id!r} is no longer at version {version}")
+        self.object_id = object_id
+        self.version = version
+
+
+def check_expected(object_id: str, current: str | None, expected: str | None) -> None:
+    """Raise ObjectChanged when a write expects version `expected` and `current` differs
+    (the compare-and-set of `put(expect_version=...)`, shared by the stores)."""
+    if expected is not None and current != expected:
+        raise ObjectChanged(object_id, expected)
+
+
+STATUSES = ("building", "ready", "failed")
+
+
 @dataclass(frozen=True)
 class ObjectRecord:
     """Index entry of one complete stored object."""
@@ -42,6 +61,12 @@ class ObjectRecord:
     updated_at: str
     size_bytes: int
     meta: dict = field(default_factory=dict)  # extent, up, diameter, estimator, image sizes, ...
+
+    @property
+    def status(self) -> str:
+        """"ready" (posed and prepared), "building" (a build job is making its poses) or
+        "failed" (the build stopped; `meta["build"]["reason"]` says why)."""
+        return str(self.meta.get("status", "ready"))
 
 
 @dataclass
@@ -64,8 +89,17 @@ class ObjectStore(ABC):
 
     @abstractmethod
     def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
-            replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
-        """Store an object; returns (record, created).  Raises ObjectExists unless `replace`."""
+            replace: bool = False, meta: dict | None = None,
+            expect_version: str | None = None) -> tuple[ObjectRecord, bool]:
+        """Store an object; returns (record, created).  Raises ObjectExists unless `replace`;
+        with `expect_version`, raises ObjectChanged unless that version is the current one
+        (checked and written under the id's write lock: a build's result never overwrites an
+        object replaced or deleted meanwhile)."""
+
+    @abstractmethod
+    def update_meta(self, object_id: str, version: str, meta: dict) -> bool:
+        """Replace the record's `meta` of this version (status, build progress); False when
+        the object is no longer at `version`.  One atomic write."""
 
     @abstractmethod
     def get(self, object_id: str) -> ObjectRecord | None: ...

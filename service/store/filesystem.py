@@ -35,7 +35,15 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, TypeVar
 
-from .base import ObjectExists, ObjectNotFound, ObjectRecord, ObjectStore, StoredObject, StoreError
+from .base import (
+    ObjectExists,
+    ObjectNotFound,
+    ObjectRecord,
+    ObjectStore,
+    StoredObject,
+    StoreError,
+    check_expected,
+)
 
 try:  # POSIX
     import fcntl
@@ -235,11 +243,13 @@ class FilesystemStore(ObjectStore):
 
     # ----------------------------------------------------------------------------- api
     def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
-            replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
+            replace: bool = False, meta: dict | None = None,
+            expect_version: str | None = None) -> tuple[ObjectRecord, bool]:
         oid = checked_id(manifest, images)
         names = [v["image"] for v in manifest["views"]]
         with self._writer(oid):
             existing = self.get(oid)
+            check_expected(oid, existing.version if existing else None, expect_version)
             if existing is not None and not replace:
                 raise ObjectExists(oid)
             version = f"{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
@@ -286,6 +296,14 @@ class FilesystemStore(ObjectStore):
                 (info["id"], info["version"], info["dir"], info["num_views"], info["units"],
                  info["created_at"], info["updated_at"], info["size_bytes"],
                  json.dumps(info["meta"])))
+
+    def update_meta(self, object_id: str, version: str, meta: dict) -> bool:
+        if not ID_RE.match(object_id):
+            return False
+        with self._writer(object_id), self._conn() as db:
+            cur = db.execute("UPDATE objects SET meta = ? WHERE id = ? AND version = ?",
+                             (json.dumps(meta), object_id, version))
+            return cur.rowcount == 1
 
     def get(self, object_id: str) -> ObjectRecord | None:
         if not ID_RE.match(object_id):

@@ -47,6 +47,7 @@ from .base import (
     StoredObject,
     StoreError,
     StoreUnavailable,
+    check_expected,
 )
 from .filesystem import ID_RE, KEY_RE, checked_id, utc_now
 
@@ -252,7 +253,8 @@ class PostgresStore(ObjectStore):
                      (f"cas6d-object:{object_id}",))
 
     def put(self, manifest: dict, images: dict[str, bytes], support_data: dict, *,
-            replace: bool = False, meta: dict | None = None) -> tuple[ObjectRecord, bool]:
+            replace: bool = False, meta: dict | None = None,
+            expect_version: str | None = None) -> tuple[ObjectRecord, bool]:
         oid = checked_id(manifest, images)
         names = [v["image"] for v in manifest["views"]]
         version = f"{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
@@ -261,6 +263,7 @@ class PostgresStore(ObjectStore):
             self._lock_id(conn, oid)
             old = conn.execute("SELECT version, created_at FROM cas6d_objects WHERE id = %s",
                                (oid,)).fetchone()
+            check_expected(oid, old[0] if old else None, expect_version)
             if old is not None and not replace:
                 raise ObjectExists(oid)
             now = utc_now()
@@ -288,6 +291,13 @@ class PostgresStore(ObjectStore):
             return rec, old is None
 
         return self._run(write)
+
+    def update_meta(self, object_id: str, version: str, meta: dict) -> bool:
+        if not ID_RE.match(object_id):
+            return False
+        return self._run(lambda c: c.execute(
+            "UPDATE cas6d_objects SET meta = %s WHERE id = %s AND version = %s RETURNING id",
+            (Json(meta), object_id, version)).fetchone() is not None)
 
     def get(self, object_id: str) -> ObjectRecord | None:
         if not ID_RE.match(object_id):

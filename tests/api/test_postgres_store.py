@@ -12,7 +12,7 @@ from service.store import ObjectExists, ObjectNotFound, StoreError, StoreUnavail
 from service.store.pg_server import LocalPostgres, find_pg_bin
 from service.store.postgres import SCHEMA_VERSION, PostgresStore
 
-from .test_store import images, manifest, put
+from .test_store import check_build_status, images, manifest, put
 
 
 def read(f):
@@ -46,6 +46,14 @@ def test_roundtrip_replace_delete(pg_url):
     for bad in ("../x", "", "a/b", "x" * 65):
         assert s.get(bad) is None and not s.delete(bad)
     s.check_writable()
+    s.close()
+
+
+def test_build_status(pg_url):
+    s = PostgresStore(pg_url)
+    check_build_status(s)
+    with psycopg.connect(pg_url) as c:  # one version left: the plain object's
+        assert c.execute("SELECT count(*) FROM cas6d_object_versions").fetchone()[0] == 1
     s.close()
 
 

@@ -223,3 +223,37 @@ def test_two_processes_share_a_store(tmp_path):
     assert json.loads(json.dumps(s.load("shared").manifest))["id"] == "shared"
     assert len(dirs(tmp_path, "objects")) == 11
     s.close()
+
+
+def check_build_status(s) -> None:
+    """A store keeps an object's status in its record's meta: `update_meta` writes one
+    version's meta, `put(expect_version=...)` writes only over that version (both stores)."""
+    from service.store import ObjectChanged
+
+    rec, _ = s.put(manifest("cap"), images(b"u"), {}, meta={"status": "building",
+                                                            "build": {"progress": 0.0}})
+    assert s.get("cap").status == "building" and rec.status == "building"
+    assert s.update_meta("cap", rec.version, {"status": "building", "build": {"progress": 0.5}})
+    assert s.get("cap").meta["build"] == {"progress": 0.5}
+    assert not s.update_meta("cap", "0-other", {"status": "failed"})
+    assert not s.update_meta("nothing", rec.version, {"status": "failed"})
+    newer, _ = put(s, "cap", b"n", replace=True)  # the user replaced it during the build
+    with pytest.raises(ObjectChanged):
+        s.put(manifest("cap"), images(b"r"), {}, replace=True, meta={"status": "ready"},
+              expect_version=rec.version)
+    assert s.get("cap") == newer and s.load("cap").images == images(b"n")
+    done, created = s.put(manifest("cap"), images(b"r"), {}, replace=True,
+                          meta={"status": "ready"}, expect_version=newer.version)
+    assert not created and s.get("cap").status == "ready" and done.status == "ready"
+    assert not s.update_meta("cap", newer.version, {"status": "failed"})  # version gone
+    assert s.delete("cap")
+    with pytest.raises(ObjectChanged):
+        s.put(manifest("cap"), images(b"r"), {}, replace=True, expect_version=done.version)
+    assert s.get("cap") is None and put(s, "plain")[0].status == "ready"
+
+
+def test_build_status(tmp_path):
+    s = FilesystemStore(tmp_path)
+    check_build_status(s)
+    assert dirs(tmp_path, "tmp") == [] and len(dirs(tmp_path, "objects")) == 1
+    s.close()
