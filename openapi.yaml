@@ -47,6 +47,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ObjectInfo'
+        '202':
+          description: 'accepted without poses: a build job estimates them; GET Location shows its status
+            (building, ready, failed)'
+          headers:
+            Location:
+              description: URL of the object
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ObjectInfo'
         '400':
           description: malformed request (multipart, JSON, missing or unexpected parts)
           content: &id001
@@ -57,7 +69,8 @@ paths:
           description: missing or invalid X-API-Key
           content: *id001
         '409':
-          description: the id exists (use PUT or ?replace=true)
+          description: 'the id exists (use PUT or ?replace=true); for a pose query or a preview: the object
+            is not ready (building or failed)'
           content: *id001
         '413':
           description: request body over the configured limit
@@ -191,6 +204,18 @@ paths:
                 type: string
         '200':
           description: replaced
+          headers:
+            Location:
+              description: URL of the object
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ObjectInfo'
+        '202':
+          description: 'accepted without poses: a build job estimates them; GET Location shows its status
+            (building, ready, failed)'
           headers:
             Location:
               description: URL of the object
@@ -340,6 +365,129 @@ paths:
               description: seconds to wait
               schema:
                 type: integer
+  /objects/{object_id}/manifest:
+    get:
+      tags:
+      - objects
+      summary: The stored manifest
+      description: 'The manifest the object is served from: for an object built from photos without poses,
+        the estimated poses, intrinsics, units and extent (upload it again as is to reuse them); while
+        building or after a failed build, the upload as it came.'
+      operationId: get_manifest_objects__object_id__manifest_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          description: object id
+          examples:
+          - ape
+          title: Object Id
+        description: object id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Manifest'
+        '401':
+          description: missing or invalid X-API-Key
+          content: *id001
+        '404':
+          description: unknown object
+          content: *id001
+        '422':
+          description: invalid content (manifest, K, poses, images, views)
+          content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
+  /objects/{object_id}/preview.png:
+    get:
+      tags:
+      - objects
+      summary: Support photos with the extent drawn
+      description: 'A PNG grid of up to `views` support photos (farthest-point order), each with the object''s
+        extent box and axes (x red, y green, z blue) drawn at its pose: a check of estimated poses and
+        extent.'
+      operationId: get_preview_objects__object_id__preview_png_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: object_id
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          description: object id
+          examples:
+          - ape
+          title: Object Id
+        description: object id
+      - name: views
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 64
+          minimum: 1
+          description: photos shown
+          default: 12
+          title: Views
+        description: photos shown
+      - name: tile
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 1024
+          minimum: 64
+          description: tile width, px
+          default: 320
+          title: Tile
+        description: tile width, px
+      responses:
+        '200':
+          description: the gallery
+          content:
+            image/png:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: missing or invalid X-API-Key
+          content: *id001
+        '404':
+          description: unknown object
+          content: *id001
+        '409':
+          description: 'the id exists (use PUT or ?replace=true); for a pose query or a preview: the object
+            is not ready (building or failed)'
+          content: *id001
+        '422':
+          description: invalid content (manifest, K, poses, images, views)
+          content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
   /objects/{object_id}/pose:
     post:
       tags:
@@ -381,6 +529,10 @@ paths:
           content: *id001
         '404':
           description: unknown object
+          content: *id001
+        '409':
+          description: 'the id exists (use PUT or ?replace=true); for a pose query or a preview: the object
+            is not ready (building or failed)'
           content: *id001
         '413':
           description: request body over the configured limit
@@ -424,6 +576,61 @@ paths:
                 contentType: application/json
               options:
                 contentType: application/json
+  /boards/{spec}.png:
+    get:
+      tags:
+      - boards
+      summary: A printable ChArUco board
+      description: 'The board `{squares_x}x{squares_y}-{square}-{marker}-{dictionary}` (e.g. `7x5-30-22-DICT_5X5_100`)
+        with a white margin of one square. With `square` and `marker` in millimetres, printed at `dpi`
+        (no scaling) the squares have the stated size: measure one after printing and put the measured
+        lengths in the manifest''s `board` (units mm).'
+      operationId: board_png_boards__spec__png_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: spec
+        in: path
+        required: true
+        schema:
+          type: string
+          maxLength: 64
+          examples:
+          - 7x5-30-22-DICT_5X5_100
+          title: Spec
+      - name: dpi
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 1200
+          minimum: 50
+          description: print resolution
+          default: 300
+          title: Dpi
+        description: print resolution
+      responses:
+        '200':
+          description: the board, greyscale PNG
+          content:
+            image/png:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: missing or invalid X-API-Key
+          content: *id001
+        '422':
+          description: invalid content (manifest, K, poses, images, views)
+          content: *id001
+        '503':
+          description: work queue full or store unreachable (see Retry-After), or estimator unavailable
+          content: *id001
+          headers:
+            Retry-After:
+              description: seconds to wait
+              schema:
+                type: integer
   /healthz:
     get:
       tags:
@@ -494,6 +701,128 @@ paths:
       - APIKeyHeader: []
 components:
   schemas:
+    BoardSpec:
+      properties:
+        squares_x:
+          type: integer
+          maximum: 64.0
+          minimum: 3.0
+          title: Squares X
+          description: squares along the board's width
+        squares_y:
+          type: integer
+          maximum: 64.0
+          minimum: 3.0
+          title: Squares Y
+          description: squares along the board's height
+        square:
+          type: number
+          exclusiveMinimum: 0.0
+          title: Square
+          description: side of a square, units
+        marker:
+          type: number
+          exclusiveMinimum: 0.0
+          title: Marker
+          description: side of a marker, units
+        dictionary:
+          type: string
+          title: Dictionary
+          description: OpenCV ArUco dictionary name
+          default: DICT_5X5_100
+      additionalProperties: false
+      type: object
+      required:
+      - squares_x
+      - squares_y
+      - square
+      - marker
+      title: BoardSpec
+      description: 'A ChArUco board: `squares_x` x `squares_y` squares of side `square`, with ArUco
+
+        markers of side `marker` from `dictionary` in the white squares (lengths in the
+
+        manifest''s units, as printed).'
+    BuildInfo:
+      properties:
+        method:
+          type: string
+          title: Method
+          description: '''sfm'' (structure from motion) or ''board'' (ChArUco)'
+        stage:
+          type: string
+          title: Stage
+          description: queued, the step running, done or failed
+        progress:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Progress
+          description: share of the build done (by stage)
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: why the build failed
+        views:
+          type: integer
+          title: Views
+          description: views uploaded
+        registered_views:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Registered Views
+          description: views that got a pose
+        unregistered_views:
+          items:
+            type: string
+          type: array
+          title: Unregistered Views
+          description: views[].image of the views without a pose (left out of the object)
+          default: []
+        extent_estimated:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Extent Estimated
+          description: the extent was estimated from the reconstructed points
+        queued_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Queued At
+        started_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Started At
+        finished_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Finished At
+        build_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Build S
+          description: seconds the build took
+        board_rms_px_median:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Board Rms Px Median
+          description: 'board builds: median reprojection error of the board''s corners'
+      type: object
+      required:
+      - method
+      - stage
+      - progress
+      - views
+      title: BuildInfo
+      description: The build job of an upload without poses (`service.onboarding`).
     CandidateOut:
       properties:
         pose:
@@ -512,6 +841,39 @@ components:
       - pose
       - score
       title: CandidateOut
+    Extent:
+      properties:
+        center:
+          anyOf:
+          - items:
+              type: number
+            type: array
+            maxItems: 3
+            minItems: 3
+          - type: 'null'
+          title: Center
+        size:
+          anyOf:
+          - items:
+              type: number
+            type: array
+            maxItems: 3
+            minItems: 3
+          - type: 'null'
+          title: Size
+        points:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+            minItems: 1
+          - type: 'null'
+          title: Points
+      additionalProperties: false
+      type: object
+      title: Extent
     ExtentInfo:
       properties:
         center:
@@ -550,6 +912,66 @@ components:
           default: ok
       type: object
       title: Health
+    Manifest:
+      additionalProperties: false
+      properties:
+        id:
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          title: Id
+          type: string
+        extent:
+          anyOf:
+          - $ref: '#/components/schemas/Extent'
+          - type: 'null'
+          default: null
+          description: required with poses; an unposed upload may leave it out (estimated)
+        units:
+          default: mm
+          description: units of poses, extent and scale; an unposed upload without scale is stored in
+            units 'sfm'
+          maxLength: 16
+          minLength: 1
+          title: Units
+          type: string
+        up:
+          anyOf:
+          - items:
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          title: Up
+        scale:
+          anyOf:
+          - $ref: '#/components/schemas/ScaleSpec'
+          - type: 'null'
+          default: null
+          description: 'unposed uploads: one known distance'
+        board:
+          anyOf:
+          - $ref: '#/components/schemas/BoardSpec'
+          - type: 'null'
+          default: null
+          description: 'unposed uploads: the printed ChArUco board in every photo; poses come from it,
+            in the board''s frame and `units`'
+        refine_focal:
+          default: false
+          description: 'unposed uploads: let the reconstruction refine each view''s focal length'
+          title: Refine Focal
+          type: boolean
+        views:
+          items:
+            $ref: '#/components/schemas/ViewSpec'
+          minItems: 4
+          title: Views
+          type: array
+      required:
+      - id
+      - views
+      title: Manifest
+      type: object
     ObjectInfo:
       properties:
         id:
@@ -557,10 +979,19 @@ components:
           title: Id
         status:
           type: string
-          const: ready
+          enum:
+          - building
+          - ready
+          - failed
           title: Status
-          description: objects are listed only once stored completely
+          description: 'ready: posed and prepared (pose queries answered); building: a build job is estimating
+            the poses (see build); failed: the build stopped (build.reason)'
           default: ready
+        build:
+          anyOf:
+          - $ref: '#/components/schemas/BuildInfo'
+          - type: 'null'
+          description: uploads without poses only
         num_views:
           type: integer
           title: Num Views
@@ -568,13 +999,18 @@ components:
           type: string
           title: Units
         extent:
-          $ref: '#/components/schemas/ExtentInfo'
+          anyOf:
+          - $ref: '#/components/schemas/ExtentInfo'
+          - type: 'null'
+          description: null until the object is ready
         up:
-          items:
-            type: number
-          type: array
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
           title: Up
-          description: object-frame up axis used for crops
+          description: object-frame up axis used for crops; null until the object is ready
         created_at:
           type: string
           title: Created At
@@ -780,6 +1216,31 @@ components:
       - status
       - checks
       title: Ready
+    ScaleSpec:
+      properties:
+        view_a:
+          type: string
+          title: View A
+          description: views[].image of the first view
+        view_b:
+          type: string
+          title: View B
+          description: views[].image of the second view
+        distance:
+          type: number
+          exclusiveMinimum: 0.0
+          title: Distance
+          description: distance between the two camera centres, `units`
+      additionalProperties: false
+      type: object
+      required:
+      - view_a
+      - view_b
+      - distance
+      title: ScaleSpec
+      description: 'The scale of an unposed upload: the distance between the camera centres of two views
+
+        (e.g. measured between two tripod positions), in the manifest''s `units`.'
     VersionInfo:
       properties:
         service:
@@ -819,107 +1280,37 @@ components:
       - estimators_available
       - models
       title: VersionInfo
-    Extent:
-      additionalProperties: false
-      properties:
-        center:
-          anyOf:
-          - items:
-              type: number
-            maxItems: 3
-            minItems: 3
-            type: array
-          - type: 'null'
-          default: null
-          title: Center
-        size:
-          anyOf:
-          - items:
-              type: number
-            maxItems: 3
-            minItems: 3
-            type: array
-          - type: 'null'
-          default: null
-          title: Size
-        points:
-          anyOf:
-          - items:
-              items:
-                type: number
-              type: array
-            minItems: 1
-            type: array
-          - type: 'null'
-          default: null
-          title: Points
-      title: Extent
-      type: object
     ViewSpec:
-      additionalProperties: false
       properties:
         image:
+          type: string
           maxLength: 255
           minLength: 1
           title: Image
-          type: string
         K:
           items:
             items:
               type: number
             type: array
+          type: array
           title: K
-          type: array
         pose:
-          items:
-            items:
-              type: number
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
             type: array
+          - type: 'null'
           title: Pose
-          type: array
+          description: 3x4 object -> camera [R|t]; leave it out in every view to have the service estimate
+            the poses
+      additionalProperties: false
+      type: object
       required:
       - image
       - K
-      - pose
       title: ViewSpec
-      type: object
-    Manifest:
-      additionalProperties: false
-      properties:
-        id:
-          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
-          title: Id
-          type: string
-        extent:
-          $ref: '#/components/schemas/Extent'
-        units:
-          default: mm
-          maxLength: 16
-          minLength: 1
-          title: Units
-          type: string
-        up:
-          anyOf:
-          - items:
-              type: number
-            maxItems: 3
-            minItems: 3
-            type: array
-          - type: 'null'
-          default: null
-          title: Up
-        views:
-          items:
-            $ref: '#/components/schemas/ViewSpec'
-          minItems: 4
-          title: Views
-          type: array
-      required:
-      - id
-      - extent
-      - views
-      title: Manifest
-      type: object
     Camera:
       additionalProperties: false
       description: JSON part `camera` of a pose request.

@@ -8,6 +8,10 @@ and the evaluation readers:
 
 `pose` is object -> camera in the object's units.  Images are RGB uint8 arrays.
 
+Every view has a pose, or none has (an *unposed* upload).  An unposed manifest may leave out
+`extent` and may give `scale` (one known distance); the service builds its poses
+(`service.onboarding`) and stores the posed manifest it made.
+
 A pose's rotation may deviate from a rotation matrix by up to `POSE_TOLERANCE` (the
 largest of |R^T R - I| and |det R - 1|): annotations such as BOP LM-O's are stored to a
 few digits and reach 0.0096.  Such a rotation is replaced by the nearest rotation (SVD,
@@ -23,8 +27,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
+from .board.spec import BoardSpec
 from .geometry import ObjectFrame, estimate_up, make_pose, project_to_so3
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
@@ -99,7 +105,9 @@ class ViewSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     image: str = Field(min_length=1, max_length=255)
     K: list[list[float]]
-    pose: list[list[float]]
+    pose: list[list[float]] | None = Field(
+        None, description="3x4 object -> camera [R|t]; leave it out in every view to have the "
+                          "service estimate the poses")
 
     @field_validator("image")
     @classmethod
@@ -117,16 +125,44 @@ class ViewSpec(BaseModel):
     @field_validator("pose")
     @classmethod
     def _pose(cls, v):
-        check_pose(v)
+        if v is not None:
+            check_pose(v)
         return v
+
+
+class ScaleSpec(BaseModel):
+    """The scale of an unposed upload: the distance between the camera centres of two views
+    (e.g. measured between two tripod positions), in the manifest's `units`."""
+
+    model_config = ConfigDict(extra="forbid")
+    view_a: str = Field(description="views[].image of the first view")
+    view_b: str = Field(description="views[].image of the second view")
+    distance: float = Field(gt=0, allow_inf_nan=False,
+                            description="distance between the two camera centres, `units`")
+
+
+def _field_errors(title: str, errors: list[tuple[tuple, str]]) -> ValidationError:
+    """A ValidationError whose entries name their own fields (model validators)."""
+    return ValidationError.from_exception_data(title, [
+        InitErrorDetails(type=PydanticCustomError("manifest_mode", msg), loc=loc, input=None)
+        for loc, msg in errors])
 
 
 class Manifest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     id: str = Field(pattern=ID_PATTERN)
-    extent: Extent
-    units: str = Field("mm", min_length=1, max_length=16)
+    extent: Extent | None = Field(
+        None, description="required with poses; an unposed upload may leave it out (estimated)")
+    units: str = Field("mm", min_length=1, max_length=16,
+                       description="units of poses, extent and scale; an unposed upload "
+                                   "without scale is stored in units 'sfm'")
     up: list[float] | None = Field(None, min_length=3, max_length=3)
+    scale: ScaleSpec | None = Field(None, description="unposed uploads: one known distance")
+    board: BoardSpec | None = Field(
+        None, description="unposed uploads: the printed ChArUco board in every photo; poses "
+                          "come from it, in the board's frame and `units`")
+    refine_focal: bool = Field(False, description="unposed uploads: let the reconstruction "
+                                                  "refine each view's focal length")
     views: list[ViewSpec] = Field(min_length=MIN_VIEWS)
 
     @field_validator("up")
@@ -143,16 +179,59 @@ class Manifest(BaseModel):
             raise ValueError("views[].image names must be unique")
         return self
 
+    @model_validator(mode="after")
+    def _all_or_no_poses(self) -> Manifest:
+        """Every view posed (extent required; scale and refine_focal refused) or none."""
+        posed = [v.pose is not None for v in self.views]
+        errors: list[tuple[tuple, str]] = []
+        if any(posed) and not all(posed):
+            n = sum(posed)
+            errors += [(("views", i, "pose"), f"missing while {n} of {len(posed)} views have "
+                        "a pose: give every view a pose, or none")
+                       for i, p in enumerate(posed) if not p][:8]
+        elif all(posed):
+            if self.extent is None:
+                errors.append((("extent",), "required when the views have poses"))
+            if self.scale is not None:
+                errors.append((("scale",), "only for uploads without poses"))
+            if self.refine_focal:
+                errors.append((("refine_focal",), "only for uploads without poses"))
+            if self.board is not None:
+                errors.append((("board",), "only for uploads without poses"))
+        if self.board is not None and self.scale is not None:
+            errors.append((("scale",), "not with a board: the board gives the scale"))
+        if self.board is not None and self.refine_focal:
+            errors.append((("refine_focal",), "not with a board: its poses use the given K"))
+        if self.scale is not None:
+            names = {v.image for v in self.views}
+            for key in ("view_a", "view_b"):
+                if getattr(self.scale, key) not in names:
+                    errors.append((("scale", key), "names no views[].image"))
+            if self.scale.view_a == self.scale.view_b:
+                errors.append((("scale", "view_b"), "must differ from view_a"))
+        if errors:
+            raise _field_errors("Manifest", errors)
+        return self
+
+    @property
+    def posed(self) -> bool:
+        return all(v.pose is not None for v in self.views)
+
     def poses(self) -> list[np.ndarray]:
         """Every view's pose as the support set uses it (rotations projected, `check_pose`)."""
+        if not self.posed:
+            raise ValueError("the manifest's views have no poses")
         return [check_pose(v.pose) for v in self.views]
 
     def pose_deviations(self) -> list[float]:
         """Per view, how far the uploaded rotation was from a rotation (`rotation_deviation`);
         those above `POSE_EXACT` were projected."""
-        return [rotation_deviation(np.asarray(v.pose, float)[:, :3]) for v in self.views]
+        return [rotation_deviation(np.asarray(v.pose, float)[:, :3]) for v in self.views
+                if v.pose is not None]
 
     def object_frame(self) -> ObjectFrame:
+        if self.extent is None:
+            raise ValueError("the manifest has no extent")
         up = self.up if self.up is not None else estimate_up(self.poses())
         if self.extent.points is not None:
             return ObjectFrame.from_points(self.extent.points, up)

@@ -10,7 +10,7 @@ from fastapi import FastAPI, Request
 from .. import __version__
 from ..settings import Settings
 from ..store import ObjectNotFound, StoreUnavailable
-from . import routes_objects, routes_ops, routes_pose
+from . import routes_boards, routes_objects, routes_ops, routes_pose
 from .metrics import MetricsMiddleware
 from .middleware import BodyLimitMiddleware
 from .openapi_doc import build_openapi
@@ -58,6 +58,7 @@ def create_app(settings: Settings | None = None, *, start: bool = True) -> FastA
     app.add_exception_handler(StoreUnavailable, _store_down)
     app.include_router(routes_objects.router)
     app.include_router(routes_pose.router)
+    app.include_router(routes_boards.router)
     app.include_router(routes_ops.router)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=svc.metrics)

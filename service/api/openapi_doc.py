@@ -13,7 +13,8 @@ _DESCRIPTIONS = {
     400: "malformed request (multipart, JSON, missing or unexpected parts)",
     401: "missing or invalid X-API-Key",
     404: "unknown object",
-    409: "the id exists (use PUT or ?replace=true)",
+    409: "the id exists (use PUT or ?replace=true); for a pose query or a preview: the "
+         "object is not ready (building or failed)",
     413: "request body over the configured limit",
     415: "not multipart/form-data",
     422: "invalid content (manifest, K, poses, images, views)",

@@ -5,10 +5,13 @@ from __future__ import annotations
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
+from ..overlay import encode_png
+from ..preview import contact_sheet
 from ..store import ObjectExists, ObjectRecord
-from ..support import ID_PATTERN, POSE_EXACT, Manifest
+from ..support import ID_PATTERN, Manifest, decode_image
 from .deps import require_api_key, svc_of
 from .inputs import (
     check_part_names,
@@ -19,9 +22,10 @@ from .inputs import (
     read_form,
     require_multipart,
 )
+from .objects import not_ready, store_posed, store_unposed
 from .openapi_doc import UPLOAD_BODY, errors
 from .problems import ApiProblem, pydantic_errors
-from .schemas import ExtentInfo, ObjectInfo, ObjectList
+from .schemas import BuildInfo, ExtentInfo, ObjectInfo, ObjectList
 from .state import Service
 
 router = APIRouter(dependencies=[Depends(require_api_key)], tags=["objects"])
@@ -29,18 +33,26 @@ router = APIRouter(dependencies=[Depends(require_api_key)], tags=["objects"])
 ObjectId = Path(pattern=ID_PATTERN, max_length=64, description="object id",
                 examples=["ape"])
 _LOCATION = {"Location": {"description": "URL of the object", "schema": {"type": "string"}}}
+_ACCEPTED = {202: {"description": "accepted without poses: a build job estimates them; GET "
+                                  "Location shows its status (building, ready, failed)",
+                   "model": ObjectInfo, "headers": _LOCATION}}
 
 
 def object_info(svc: Service, rec: ObjectRecord) -> ObjectInfo:
     m = rec.meta
-    ext = m.get("extent", {})
+    ext = m.get("extent")
+    ready = rec.status == "ready"
     return ObjectInfo(
-        id=rec.id, num_views=rec.num_views, units=rec.units,
+        id=rec.id, status=rec.status,
+        build=BuildInfo.model_validate(m["build"]) if "build" in m else None,
+        num_views=rec.num_views, units=rec.units,
         extent=ExtentInfo(center=ext.get("center", [0.0, 0.0, 0.0]),
                           size=ext.get("size", [0.0, 0.0, 0.0]),
                           diameter=float(m.get("diameter", 0.0)),
-                          from_points=bool(ext.get("from_points", False))),
-        up=m.get("up", [0.0, 0.0, 1.0]), created_at=rec.created_at, updated_at=rec.updated_at,
+                          from_points=bool(ext.get("from_points", False)))
+        if ready and ext is not None else None,
+        up=m.get("up", [0.0, 0.0, 1.0]) if ready else None,
+        created_at=rec.created_at, updated_at=rec.updated_at,
         version=rec.version, size_bytes=rec.size_bytes, estimator=m.get("estimator", ""),
         image_names=list(m.get("image_names", [])),
         pose_projected_views=list(m.get("pose_projected_views", [])),
@@ -111,32 +123,6 @@ async def _parse_upload(request: Request, svc: Service) -> tuple[Manifest, dict[
     return manifest, images
 
 
-def _store_object(svc: Service, manifest: Manifest, images: dict[str, bytes], replace: bool):
-    """Worker thread: decode + check, prepare the estimator, write the store, cache."""
-    support, sizes = svc.decode_support(manifest, images)
-    prepared = svc.prepare(support, "upload")
-    frame = support.frame
-    deviations = manifest.pose_deviations()
-    ext = manifest.extent
-    if ext.points is not None:
-        pts = np.asarray(ext.points, float)
-        extent = {"center": ((pts.min(0) + pts.max(0)) / 2).tolist(),
-                  "size": (pts.max(0) - pts.min(0)).tolist(), "from_points": True}
-    else:
-        extent = {"center": list(ext.center), "size": list(ext.size), "from_points": False}
-    meta = {"extent": extent, "diameter": frame.diameter, "up": frame.up.tolist(),
-            "estimator": svc.estimator_name, "image_names": [v.image for v in manifest.views],
-            "image_sizes": [list(s) for s in sizes],
-            "pose_projected_views": [i for i, d in enumerate(deviations) if d > POSE_EXACT],
-            "max_pose_deviation": max(deviations)}
-    doc = manifest.model_dump(mode="json", exclude_none=True)
-    record, created = svc.store.put(doc, {v.image: images[v.image] for v in manifest.views},
-                                    svc.support_data(support, sizes), replace=replace, meta=meta)
-    svc.cache.put((record.id, record.version), prepared)
-    svc.keep_prepared(record, prepared)
-    return record, created
-
-
 async def _upload(request: Request, response: Response, *, replace: bool,
                   path_id: str | None) -> ObjectInfo:
     svc = svc_of(request)
@@ -146,11 +132,16 @@ async def _upload(request: Request, response: Response, *, replace: bool,
                          [("manifest.id", f"must equal the path id {path_id!r}")])
     if not replace and await run_in_threadpool(svc.store.get, manifest.id) is not None:
         raise _conflict(manifest.id)
+    store = store_posed if manifest.posed else store_unposed
     try:
-        record, created = await svc.queue.run(_store_object, svc, manifest, images, replace)
+        record, created = await svc.queue.run(store, svc, manifest, images, replace)
     except ObjectExists as exc:
         raise _conflict(exc.object_id) from exc
-    response.status_code = 201 if created else 200
+    if manifest.posed:
+        response.status_code = 201 if created else 200
+    else:
+        svc.builds.submit(record)
+        response.status_code = 202
     response.headers["Location"] = f"/objects/{record.id}"
     return object_info(svc, record)
 
@@ -165,7 +156,7 @@ def _conflict(object_id: str) -> ApiProblem:
     openapi_extra=UPLOAD_BODY,
     responses={201: {"description": "stored", "headers": _LOCATION},
                200: {"description": "replaced (replace=true)", "model": ObjectInfo,
-                     "headers": _LOCATION},
+                     "headers": _LOCATION}, **_ACCEPTED,
                **errors(400, 401, 409, 413, 415, 422, 503)})
 async def create_object(request: Request, response: Response,
                         replace: bool = Query(False, description="replace an existing id")
@@ -178,6 +169,7 @@ async def create_object(request: Request, response: Response,
     summary="Create or replace a support set", openapi_extra=UPLOAD_BODY,
     responses={201: {"description": "created", "headers": _LOCATION},
                200: {"description": "replaced", "model": ObjectInfo, "headers": _LOCATION},
+               **_ACCEPTED,
                **errors(400, 401, 413, 415, 422, 503)})
 async def put_object(request: Request, response: Response,
                      object_id: str = ObjectId) -> ObjectInfo:
@@ -202,6 +194,51 @@ def get_object(request: Request, object_id: str = ObjectId) -> ObjectInfo:
     if rec is None:
         raise not_found(object_id)
     return object_info(svc, rec)
+
+
+@router.get("/objects/{object_id}/manifest", response_model=Manifest,
+            response_model_exclude_none=True, summary="The stored manifest",
+            description="The manifest the object is served from: for an object built from "
+                        "photos without poses, the estimated poses, intrinsics, units and "
+                        "extent (upload it again as is to reuse them); while building or "
+                        "after a failed build, the upload as it came.",
+            responses=errors(401, 404, 422, 503))
+def get_manifest(request: Request, object_id: str = ObjectId) -> JSONResponse:
+    return JSONResponse(svc_of(request).store.load(object_id).manifest)
+
+
+def _preview_job(svc: Service, object_id: str, views: int, tile: int) -> bytes:
+    """Worker thread: the stored support photos (farthest-point order) with the box drawn."""
+    stored = svc.store.load(object_id)
+    if stored.record.status != "ready":
+        raise not_ready(stored.record)
+    manifest = Manifest.model_validate(stored.manifest)
+    order = stored.support_data.get("fps_order") or list(range(len(manifest.views)))
+    chosen = [manifest.views[i] for i in order[:views]]
+    images = [decode_image(stored.images[v.image]) for v in chosen]
+    ext = stored.record.meta["extent"]
+    sheet = contact_sheet(images, [np.asarray(v.K, float) for v in chosen],
+                          [np.asarray(v.pose, float) for v in chosen], ext["center"],
+                          ext["size"], tile=tile, labels=[v.image for v in chosen])
+    return encode_png(sheet)
+
+
+@router.get("/objects/{object_id}/preview.png", summary="Support photos with the extent drawn",
+            description="A PNG grid of up to `views` support photos (farthest-point order), "
+                        "each with the object's extent box and axes (x red, y green, z blue) "
+                        "drawn at its pose: a check of estimated poses and extent.",
+            response_class=Response,
+            responses={200: {"content": {"image/png": {"schema": {"type": "string",
+                                                                  "format": "binary"}}},
+                             "description": "the gallery"},
+                       **errors(401, 404, 409, 422, 503)})
+async def get_preview(request: Request, object_id: str = ObjectId,
+                      views: int = Query(12, ge=1, le=64, description="photos shown"),
+                      tile: int = Query(320, ge=64, le=1024, description="tile width, px")
+                      ) -> Response:
+    svc = svc_of(request)
+    png = await svc.queue.run(_preview_job, svc, object_id, views, tile)
+    return Response(png, media_type="image/png")
 
 
 @router.delete("/objects/{object_id}", status_code=204, summary="Delete an object",

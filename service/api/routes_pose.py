@@ -31,6 +31,7 @@ from .inputs import (
     require_multipart,
     single,
 )
+from .objects import not_ready
 from .openapi_doc import POSE_BODY, errors
 from .problems import ApiProblem, pydantic_errors
 from .routes_objects import ObjectId, not_found
@@ -137,7 +138,7 @@ def _estimate_job(svc: Service, record, data: bytes, camera: Camera, opts: PoseO
                                     " the overlay PNG instead (pose in X-Cas6D-* headers)",
                      "content": {"image/png": {"schema": {"type": "string",
                                                           "format": "binary"}}}},
-               **errors(400, 401, 404, 413, 415, 422, 503)})
+               **errors(400, 401, 404, 409, 413, 415, 422, 503)})
 async def estimate_pose(request: Request, object_id: str = ObjectId):
     t_start = time.perf_counter()
     svc = svc_of(request)
@@ -165,6 +166,8 @@ async def estimate_pose(request: Request, object_id: str = ObjectId):
     record = await run_in_threadpool(svc.store.get, object_id)
     if record is None:
         raise not_found(object_id)
+    if record.status != "ready":
+        raise not_ready(record)
     if svc.before_pose is not None:
         await svc.before_pose(record.id)
     want_png = _wants_png(request)

@@ -49,14 +49,39 @@ class ExtentInfo(BaseModel):
     from_points: bool = Field(False, description="derived from an uploaded point cloud")
 
 
+class BuildInfo(BaseModel):
+    """The build job of an upload without poses (`service.onboarding`)."""
+
+    method: str = Field(description="'sfm' (structure from motion) or 'board' (ChArUco)")
+    stage: str = Field(description="queued, the step running, done or failed")
+    progress: float = Field(ge=0, le=1, description="share of the build done (by stage)")
+    reason: str | None = Field(None, description="why the build failed")
+    views: int = Field(description="views uploaded")
+    registered_views: int | None = Field(None, description="views that got a pose")
+    unregistered_views: list[str] = Field(
+        [], description="views[].image of the views without a pose (left out of the object)")
+    extent_estimated: bool | None = Field(
+        None, description="the extent was estimated from the reconstructed points")
+    queued_at: str | None = None
+    started_at: str | None = None
+    finished_at: str | None = None
+    build_s: float | None = Field(None, description="seconds the build took")
+    board_rms_px_median: float | None = Field(
+        None, description="board builds: median reprojection error of the board's corners")
+
+
 class ObjectInfo(BaseModel):
     id: str
-    status: Literal["ready"] = Field(
-        "ready", description="objects are listed only once stored completely")
+    status: Literal["building", "ready", "failed"] = Field(
+        "ready", description="ready: posed and prepared (pose queries answered); building: "
+                             "a build job is estimating the poses (see build); failed: the "
+                             "build stopped (build.reason)")
+    build: BuildInfo | None = Field(None, description="uploads without poses only")
     num_views: int
     units: str
-    extent: ExtentInfo
-    up: list[float] = Field(description="object-frame up axis used for crops")
+    extent: ExtentInfo | None = Field(description="null until the object is ready")
+    up: list[float] | None = Field(description="object-frame up axis used for crops; null "
+                                               "until the object is ready")
     created_at: str = Field(description="ISO 8601 UTC; kept when the object is replaced")
     updated_at: str
     version: str = Field(description="changes on every upload of this id")

@@ -18,8 +18,10 @@ from ..geometry import camera_centers, farthest_point_sampling
 from ..settings import Settings
 from ..store import ObjectRecord, ObjectStore, StoreError, open_store
 from ..support import Manifest, SupportSet, support_set_from_manifest
+from .builds import Builds
 from .inputs import InputError, check_principal_point, decode_checked
 from .metrics import Metrics
+from .objects import not_ready
 from .problems import ApiProblem
 from .runtime import EstimatorCache, Prepared, WorkQueue
 
@@ -36,6 +38,7 @@ class Service:
     store: ObjectStore | None = None
     cache: EstimatorCache | None = None
     queue: WorkQueue | None = None
+    builds: Builds | None = None  # the build jobs of unposed uploads
     metrics: Metrics = field(default_factory=Metrics)
     estimator_error: str | None = None
     estimators: list[str] = field(default_factory=list)
@@ -66,8 +69,18 @@ class Service:
         m.gauge("cas6d_work_rejected_total", "requests refused with 503 (queue full)",
                 lambda: self.queue.rejected, "counter")
         m.gauge("cas6d_uptime_seconds", "seconds since start", lambda: time.time() - m.started)
+        m.gauge("cas6d_builds_pending", "build jobs of unposed uploads queued or running in "
+                "this process", lambda: self.builds.pending)
+        m.gauge("cas6d_builds_finished_total", "build jobs finished in this process (ready, "
+                "failed or dropped)", lambda: sum(self.builds.finished.values()),
+                "counter")
+
+        self.builds = Builds(self)
+        self.builds.resume()
 
     def stop(self) -> None:
+        if self.builds is not None:
+            self.builds.shutdown()
         if self.queue is not None:
             self.queue.shutdown()
         if self.store is not None:
@@ -124,6 +137,13 @@ class Service:
     def decode_support(self, manifest: Manifest, images: dict[str, bytes]
                        ) -> tuple[SupportSet, list[tuple[int, int]]]:
         """Decode and check every support image; all problems at once as one 422."""
+        decoded, sizes = self.decode_images(manifest, images)
+        return support_set_from_manifest(manifest, decoded), sizes
+
+    def decode_images(self, manifest: Manifest, images: dict[str, bytes]
+                      ) -> tuple[dict[str, np.ndarray], list[tuple[int, int]]]:
+        """Every view's image decoded (RGB) and checked, with its (width, height); all
+        problems at once as one 422."""
         s = self.settings
         errors: list[tuple[str, str]] = []
         decoded: dict[str, np.ndarray] = {}
@@ -142,7 +162,7 @@ class Service:
             sizes.append((w, h))
         if errors:
             raise ApiProblem(422, f"{len(errors)} support image(s) failed the checks", errors)
-        return support_set_from_manifest(manifest, decoded), sizes
+        return decoded, sizes
 
     # ------------------------------------------------------------ prepared support kept
     def keep_prepared(self, record: ObjectRecord, prepared: Prepared) -> None:
@@ -221,6 +241,8 @@ class Service:
             if stored.record.version != record.version:
                 moved.append(stored.record)
                 raise _VersionMoved
+            if stored.record.status != "ready":  # replaced by an upload still building
+                raise not_ready(stored.record)
             manifest = Manifest.model_validate(stored.manifest)
             support, _ = self.decode_support(manifest, stored.images)
             data = self.kept_prepared(record)
