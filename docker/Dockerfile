@@ -14,8 +14,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY service ./service
-RUN pip install --no-cache-dir '.[postgres]' \
-    && python -c "import service.api, service.estimators, service.store.postgres"
+# the onboarding extra (pycolmap): uploads without poses, built by structure from motion
+RUN pip install --no-cache-dir '.[postgres,onboarding]' \
+    && python -c "import service.api, service.estimators, service.store.postgres, service.sfm"
 
 RUN useradd --system --uid 10001 --no-create-home --home-dir /nonexistent cas6d \
     && mkdir -p /data && chown cas6d:cas6d /data

@@ -168,17 +168,26 @@ BOARD = {"squares_x": 7, "squares_y": 5, "square": 30.0, "marker": 22.0,
          "dictionary": "DICT_5X5_100"}
 
 
-def test_board_upload_builds_in_the_board_frame_and_prints(server):
+@pytest.fixture(scope="module")
+def board_upload():
+    """6 renders of a HOPE object on the board: (captures, PNG bytes, views without poses)."""
     pytest.importorskip("numba")
     from model_export.synth.board_scene import board_captures
+    from service.board import BoardSpec
+
+    caps = board_captures(BoardSpec(**BOARD), 6, size=(480, 360), focal=450.0, seed=5)
+    images = {f"b{i}.png": cv2.imencode(".png", cv2.cvtColor(c.image, cv2.COLOR_RGB2BGR))[1]
+              .tobytes() for i, c in enumerate(caps)}
+    views = [{"image": n, "K": c.K.tolist()} for n, c in zip(images, caps, strict=True)]
+    return caps, images, views
+
+
+def test_board_upload_builds_in_the_board_frame_and_prints(server, board_upload):
     from service.board import BoardSpec, board_pose
     from service.geometry import rotation_angle
 
     spec = BoardSpec(**BOARD)
-    caps = board_captures(spec, 6, size=(480, 360), focal=450.0, seed=5)
-    images = {f"b{i}.png": cv2.imencode(".png", cv2.cvtColor(c.image, cv2.COLOR_RGB2BGR))[1]
-              .tobytes() for i, c in enumerate(caps)}
-    views = [{"image": n, "K": c.K.tolist()} for n, c in zip(images, caps, strict=True)]
+    caps, images, views = board_upload
     with server.client() as c:
         r = c.get(f"/boards/{spec.name()}.png", params={"dpi": 100})
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
@@ -204,3 +213,33 @@ def test_board_upload_builds_in_the_board_frame_and_prints(server):
         assert info["status"] == "failed" and info["build"]["reason"].startswith("no board found")
     assert board_pose(cv2.cvtColor(printed, cv2.COLOR_BGR2RGB),
                       np.array([[2000.0, 0, 530], [0, 2000.0, 412], [0, 0, 1]]), spec) is not None
+
+
+def test_builds_on_the_postgresql_store(request, tmp_path, board_upload):
+    """The same status flow with the objects in PostgreSQL: a board build gets ready, a
+    build without any board fails, and a restart serves both as they were."""
+    from .conftest import store_location
+
+    _, images, views = board_upload
+    pg = Server(store_location("postgresql", tmp_path, request), tmp_path, env={
+        "CAS6D_ESTIMATOR": "test-oracle", "CAS6D_ESTIMATOR_MODULES": FAKE_MODULE}).start()
+    try:
+        with pg.client() as c:
+            assert upload(c, {"id": "pg-board", "board": BOARD, "views": views},
+                          images).status_code == 202
+            wrong = dict(BOARD, dictionary="DICT_4X4_50")
+            assert upload(c, {"id": "pg-none", "board": wrong, "views": views},
+                          images).status_code == 202
+            assert c.get("/objects/pg-board").json()["status"] in ("building", "ready")
+            for oid, status in (("pg-board", "ready"), ("pg-none", "failed")):
+                info, _ = wait_for(c, oid, lambda i: i["status"] != "building", 60)
+                assert info["status"] == status, info
+        pg.restart()
+        with pg.client() as c:
+            got = {o["id"]: o["status"] for o in c.get("/objects").json()["objects"]}
+            assert got == {"pg-board": "ready", "pg-none": "failed"}
+            d, f = pose_parts(images["b0.png"], views[0]["K"])
+            assert c.post("/objects/pg-board/pose", data=d, files=f).status_code == 200
+            assert_problem(c.post("/objects/pg-none/pose", data=d, files=f), 409)
+    finally:
+        pg.stop()
