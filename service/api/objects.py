@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..onboarding.build import SFM_UNITS
 from ..store import ObjectRecord
 from ..store.filesystem import utc_now
 from ..support import POSE_EXACT, Manifest
@@ -65,6 +66,8 @@ def store_unposed(svc: Service, manifest: Manifest, images: dict[str, bytes], re
                       "progress": 0.0,
                       "views": len(manifest.views), "queued_at": utc_now()}}
     doc = manifest.model_dump(mode="json", exclude_none=True)
+    if manifest.board is None and manifest.scale is None:
+        doc["units"] = SFM_UNITS  # the record shows the units the object will have
     return svc.store.put(doc, {v.image: images[v.image] for v in manifest.views},
                          {"image_sizes": [list(s) for s in sizes]}, replace=replace, meta=meta)
 

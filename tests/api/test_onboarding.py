@@ -85,6 +85,7 @@ def test_unposed_upload_is_built_through_a_kill_9(server, dtu_upload):
         assert r.headers["location"] == "/objects/dtu-unposed"
         body = r.json()
         assert body["status"] == "building" and body["extent"] is None
+        assert body["units"] == "sfm"  # no scale given: the units the object will have
         assert body["build"]["stage"] == "queued" and body["build"]["views"] == VIEWS
         d, f = pose_parts(images[name], manifest["views"][0]["K"])
         p = assert_problem(c.post("/objects/dtu-unposed/pose", data=d, files=f), 409,
