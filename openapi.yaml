@@ -595,6 +595,7 @@ paths:
         schema:
           type: string
           maxLength: 64
+          pattern: ^(\d{1,2})x(\d{1,2})-(\d+(?:\.\d+)?)-(\d+(?:\.\d+)?)-(DICT_[A-Z0-9_]+)$
           examples:
           - 7x5-30-22-DICT_5X5_100
           title: Spec

@@ -6,13 +6,14 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from pydantic import ValidationError
 
 from ..board import BoardSpec, render_board
+from ..board.spec import SPEC_PATTERN
 from ..overlay import encode_png
 from .deps import require_api_key, svc_of
 from .openapi_doc import errors
 from .problems import ApiProblem, pydantic_errors
 
 router = APIRouter(dependencies=[Depends(require_api_key)], tags=["boards"])
-MAX_PIXELS = 64_000_000
+MAX_PIXELS = 20_000_000  # an A3 sheet at 300 dpi is 17.4 million
 MM_PER_INCH = 25.4
 
 
@@ -34,7 +35,8 @@ def _png(spec: BoardSpec, px: int) -> bytes:
                      "description": "the board, greyscale PNG"},
                **errors(401, 422, 503)})
 async def board_png(request: Request,
-                    spec: str = Path(max_length=64, examples=["7x5-30-22-DICT_5X5_100"]),
+                    spec: str = Path(max_length=64, pattern=SPEC_PATTERN,
+                                     examples=["7x5-30-22-DICT_5X5_100"]),
                     dpi: int = Query(300, ge=50, le=1200, description="print resolution")
                     ) -> Response:
     try:

@@ -10,7 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 DICTIONARIES = {name: getattr(cv2.aruco, name) for name in dir(cv2.aruco)
                 if name.startswith("DICT_") and "APRILTAG" not in name}
-_NAME = re.compile(r"^(\d{1,2})x(\d{1,2})-(\d+(?:\.\d+)?)-(\d+(?:\.\d+)?)-(DICT_[A-Z0-9_]+)$")
+SPEC_PATTERN = r"^(\d{1,2})x(\d{1,2})-(\d+(?:\.\d+)?)-(\d+(?:\.\d+)?)-(DICT_[A-Z0-9_]+)$"
+_NAME = re.compile(SPEC_PATTERN)
 
 
 class BoardSpec(BaseModel):
