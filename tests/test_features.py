@@ -169,3 +169,22 @@ def test_featuremetric_align_recovers_a_perturbed_pose():
     assert np.linalg.norm(out[:2, 3]) < 0.01
     # fewer than 6 points: the pose is returned as given
     np.testing.assert_array_equal(align(dense, Kc, start, X[:5], D[:5]), start)
+
+
+def test_consensus_averages_only_the_candidates_that_agree_with_the_best():
+    from service import geometry as g
+    from service.estimators.cascade import consensus
+
+    def pose(angle, z):
+        return g.make_pose(g.rot_y(angle), [0.0, 0.0, z])
+
+    best = [pose(0.0, 100.0), pose(0.1, 100.0)]
+    near = [pose(0.0, 100.0), pose(0.2, 104.0)]  # 5.7° and 4 % away: averaged
+    far = [pose(0.0, 100.0), pose(0.8, 100.0)]  # 40° away: left out
+    deep = [pose(0.0, 100.0), pose(0.1, 130.0)]  # 26 % deeper: left out
+    out = consensus([best, near, far, deep], max_deg=15.0, max_depth=0.1)
+    assert len(out) == 2
+    np.testing.assert_allclose(out[1], g.mean_pose([best[1], near[1]]))
+    np.testing.assert_allclose(out[1][2, 3], 102.0)
+    assert consensus([best, far], 15.0, 0.1) == [best[0], best[1]]
+    assert consensus([best, near], 0.0, 0.1)[1] is best[1]  # 0°: the best alone

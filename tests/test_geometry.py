@@ -89,6 +89,23 @@ def test_project_to_so3_and_is_rotation():
     assert not g.is_rotation(np.full((3, 3), np.nan))
 
 
+def test_mean_pose_hand_computed():
+    """Rotations ±0.3 rad about one axis average to no rotation; translations to their mean
+    (weighted: 3:1); a single pose is its own mean."""
+    a = g.make_pose(g.rot_z(0.3), [0.0, 0.0, 10.0])
+    b = g.make_pose(g.rot_z(-0.3), [4.0, 0.0, 14.0])
+    m = g.mean_pose([a, b])
+    np.testing.assert_allclose(m[:, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(m[:, 3], [2.0, 0.0, 12.0])
+    w = g.mean_pose([a, b], [3.0, 1.0])
+    np.testing.assert_allclose(w[:, 3], [1.0, 0.0, 11.0])
+    # the weighted chordal mean of two rotations about one axis lies on that axis,
+    # nearer the heavier one
+    angle = np.arctan2(w[1, 0], w[0, 0])
+    assert 0.0 < angle < 0.3 and g.is_rotation(w[:, :3])
+    np.testing.assert_allclose(g.mean_pose([a]), a)
+
+
 # ---------- poses and projection ----------
 
 

@@ -29,8 +29,10 @@ Query:
    to one 8-px descriptor cell, then to half of one.
    The featuremetric stages pin the depth down far better than sparse matches.
    A refined pose is kept only when its verification score is not lower.
-5. **Best of K** by the verification score; below `min_score` the object counts
-   as not found (the candidates are still returned).
+5. **Best of K** by the verification score, averaged with the candidates that
+   converged to the same solution (within `consensus_deg` and `consensus_depth`);
+   below `min_score` the object counts as not found (the candidates are still
+   returned).
 
 A query's `prior_pose` (one or more poses) replaces steps 1-2: the given poses are the
 hypotheses.
@@ -67,9 +69,11 @@ from ..geometry import (
     camera_centers,
     crop_disk_mask,
     grey_outside_box,
+    mean_pose,
     object_crop,
     project_points,
     ray_crop,
+    rotation_angle,
 )
 from ..support import SupportSet
 from .base import (
@@ -134,6 +138,11 @@ class FeatureCascadeOptions(EstimatorParams):
                                                  "featuremetric stage after the PnP stages")
     featuremetric_scale: float = Field(0.3, gt=0, description="robust loss scale of the "
                                        "featuremetric residuals (descriptor units)")
+    consensus_deg: float = Field(15.0, ge=0, le=180, description="candidates within this "
+                                 "rotation (and `consensus_depth`) of the best are averaged "
+                                 "with it (0: the best alone)")
+    consensus_depth: float = Field(0.1, ge=0, le=1, description="largest relative depth "
+                                   "difference of a candidate averaged with the best")
     min_score: float = Field(0.3, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
@@ -141,21 +150,42 @@ class FeatureCascadeOptions(EstimatorParams):
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
 
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+
+
+def consensus(stage_lists: list[list[np.ndarray]], max_deg: float,
+              max_depth: float) -> list[np.ndarray]:
+    """The answer after each stage from candidates ranked best first (each a list of
+    poses, one per stage): the best one's pose averaged (`mean_pose`) with those whose
+    final pose lies within `max_deg` of its rotation and `max_depth` (relative) of its
+    depth.  Candidates from different proposals that converge to one solution land at
+    slightly different depths and rotations; their mean is closer to the truth than the
+    best one alone (docs/model.md)."""
+    best = stage_lists[0][-1]
+    agree = [s for s in stage_lists
+             if len(s) == len(stage_lists[0]) and s[-1][2, 3] > 0 < best[2, 3]
+             and np.degrees(rotation_angle(s[-1][:, :3], best[:, :3])) <= max_deg
+             and abs(np.log(s[-1][2, 3] / best[2, 3])) <= max_depth]
+    if len(agree) < 2:
+        return stage_lists[0]
+    return [mean_pose([s[i] for s in agree]) for i in range(len(stage_lists[0]))]
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class FeaturePrepared:
-    """What the feature cascade keeps per object: the sparse model, the learned detector's
-    prepared support, and the options the model was built with."""
+    """What the feature cascade keeps per object: the sparse model, its points' descriptors
+    read at each featuremetric crop size other than the model's own (`scaled`), the learned
+    detector's prepared support, and the options the model was built with."""
 
     model: SparseModel
+    scaled: dict[int, np.ndarray]  # crop size -> (P, D) unit descriptors
     learned: PreparedSupport | None
     build: str  # JSON of the model-building options
 
     def save(self, f) -> None:
         arrays = {f"model.{k}": v for k, v in self.model.to_arrays().items()}
+        arrays.update({f"scaled.{k}": v for k, v in self.scaled.items()})
         if self.learned is not None:
             arrays.update({f"learned.{k}": v for k, v in self.learned.to_arrays().items()})
         np.savez(f, format_version=FORMAT_VERSION, build=np.asarray(self.build), **arrays)
@@ -167,8 +197,10 @@ class FeaturePrepared:
                 raise ValueError(f"feature model format {int(z['format_version'])} is not "
                                  f"{FORMAT_VERSION}; prepare the object again")
             part = {k: {n.split(".", 1)[1]: z[n] for n in z.files if n.startswith(k + ".")}
-                    for k in ("model", "learned")}
+                    for k in ("model", "scaled", "learned")}
             return FeaturePrepared(SparseModel.from_arrays(part["model"]),
+                                   {int(k): np.asarray(v, np.float32)
+                                    for k, v in part["scaled"].items()},
                                    PreparedSupport.from_arrays(part["learned"])
                                    if part["learned"] else None, str(z["build"]))
 
@@ -203,15 +235,18 @@ class FeatureCascadeEstimator(Estimator):
              for z in (box[0][2], box[1][2])])
         poses_n = support.normalised_poses()
         self.model: SparseModel = kept.model if kept is not None else self._build_model(poses_n)
+        self.scaled = kept.scaled if kept is not None else {
+            size: self._scaled_descriptors(poses_n, size)
+            for size in self.cfg.featuremetric_sizes if size != self.cfg.crop_size}
         dirs = camera_centers(poses_n)
         self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-        self.prepared = FeaturePrepared(self.model, None if self.learned is None
+        self.prepared = FeaturePrepared(self.model, self.scaled, None if self.learned is None
                                         else self.learned.prepared, self._build_settings())
         self.build_ms = (time.perf_counter() - t0) * 1000.0
 
     _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
                      "min_pair_deg", "max_pair_deg", "ratio", "epipolar_px", "reproj_px",
-                     "box_margin", "min_views")
+                     "box_margin", "min_views", "featuremetric_sizes")
 
     def _build_settings(self) -> str:
         """The options the sparse model depends on, as kept with it."""
@@ -239,6 +274,25 @@ class FeatureCascadeEstimator(Estimator):
         log.info("object %s: %d model points from %d view pairs (%.1f s)", self.support.id,
                  len(model), len(pairs), time.perf_counter() - t0)
         return model
+
+    def _scaled_descriptors(self, poses_n: list[np.ndarray], size: int) -> np.ndarray:
+        """(P, D) each model point's descriptor as a `size`-px crop sees it: the dense maps
+        of the support views' `size`-px crops sampled where the views observed the point
+        project it, averaged and renormalised.  XFeat's descriptors change with scale,
+        so a featuremetric stage on a larger crop compares the query with these, not with
+        the model's own (read at `crop_size`)."""
+        m = self.model
+        acc = np.zeros(m.point_descriptors.shape, np.float64)
+        for v, (view, pose_n) in enumerate(zip(self.support.views, poses_n, strict=True)):
+            pts = m.point_of[m.view_of == v]
+            if len(pts) == 0:
+                continue
+            warp = self._crop_at(view.K, pose_n, size)
+            desc, _, _, scale = self.xfeat.dense(self._crop_image(view.image, warp, pose_n))
+            uv = project_points(warp.K, warp.pose_to_crop(pose_n), m.points[pts])
+            np.add.at(acc, pts, sample_map(desc, uv / scale))
+        acc /= np.linalg.norm(acc, axis=1, keepdims=True) + 1e-9
+        return acc.astype(np.float32)
 
     # -- the preparation kept by the store ----------------------------------------------------
 
@@ -380,8 +434,9 @@ class FeatureCascadeEstimator(Estimator):
         warp = self._crop_at(K, pose_n, size)
         desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
         K_map = np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ warp.K
+        descriptors = self.scaled.get(warp.size, self.model.point_descriptors)
         pose_c = align(desc, K_map, warp.pose_to_crop(pose_n), self.model.points[pts],
-                       self.model.point_descriptors[pts],
+                       descriptors[pts],
                        iters=self.cfg.featuremetric_iters,
                        loss_scale=self.cfg.featuremetric_scale)
         return warp.pose_from_crop(pose_c)
@@ -446,9 +501,11 @@ class FeatureCascadeEstimator(Estimator):
                 stages, score = [pose0] * len(stages), score0
             cands.append((score, [pose0, *stages]))
         cands.sort(key=lambda c: -c[0])
+        score = cands[0][0]
+        stages = consensus([c[1] for c in cands], self.cfg.consensus_deg,
+                           self.cfg.consensus_depth)
         timing["refine"] = (time.perf_counter() - t) * 1000.0
         timing["total"] = sum(timing.values())
-        score, stages = cands[0]
         candidates = [Candidate(self.frame.denormalise_pose(c[1][-1]), c[0]) for c in cands]
         if score < self.cfg.min_score:  # the candidates are kept for the caller to inspect
             return PoseEstimate(None, score, candidates=candidates, timing_ms=timing)

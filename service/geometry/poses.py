@@ -4,13 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rotations import skew
+from .rotations import project_to_so3, skew
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.concatenate(
         [np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3, 1)], 1
     )
+
+
+def mean_pose(poses, weights=None) -> np.ndarray:
+    """The weighted mean of 3x4 poses: the rotation nearest (Frobenius) to the weighted sum
+    of the rotation matrices (the chordal L2 mean) and the weighted mean translation."""
+    P = np.asarray(poses, float).reshape(-1, 3, 4)
+    w = np.ones(len(P)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    return make_pose(project_to_so3(np.einsum("n,nij->ij", w, P[:, :, :3])), w @ P[:, :, 3])
 
 
 def to_homogeneous(pose: np.ndarray) -> np.ndarray:

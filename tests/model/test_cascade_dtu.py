@@ -58,6 +58,10 @@ def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     kept = type(est).load_prepared(buf)
     assert isinstance(kept, FeaturePrepared)
     np.testing.assert_array_equal(kept.model.points, est.model.points)
+    # the model points' descriptors at the 640-px featuremetric stage, unit length
+    assert set(kept.scaled) == {640}
+    np.testing.assert_array_equal(kept.scaled[640], est.scaled[640])
+    np.testing.assert_allclose(np.linalg.norm(kept.scaled[640], axis=1), 1.0, atol=1e-4)
     again = build_estimator("cascade", support, EstimatorOptions(prepared=kept))
     assert again.model is kept.model  # used, not rebuilt
     r = again.estimate(read_image(q.image_path), q.K)
