@@ -810,6 +810,11 @@ components:
           - type: 'null'
           title: Build S
           description: seconds the build took
+        attempts:
+          type: integer
+          title: Attempts
+          description: times the build started (a restart starts it again)
+          default: 0
         board_rms_px_median:
           anyOf:
           - type: number

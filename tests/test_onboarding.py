@@ -90,3 +90,26 @@ def test_contact_sheet_draws_the_box_on_every_tile():
         t = sheet[r * 120:(r + 1) * 120, c * 160:(c + 1) * 160]
         assert (t[..., 1] > 150).sum() > 100, i  # green box edges
     assert sheet[120:, 160:].max() == 0  # the empty cells stay black
+
+
+def test_a_build_interrupted_by_every_restart_fails_on_its_fourth_start(tmp_path):
+    from types import SimpleNamespace
+
+    from service.api.builds import MAX_ATTEMPTS, Builds
+    from service.store import FilesystemStore
+
+    store = FilesystemStore(tmp_path)
+    views = [{"image": f"v{i}.png", "K": K.tolist()} for i in range(4)]
+    rec, _ = store.put({"id": "cut", "views": views}, {v["image"]: b"\x89PNG" for v in views},
+                       {}, meta={"status": "building",
+                                 "build": {"method": "sfm", "stage": "structure from motion",
+                                           "progress": 0.05, "views": 4,
+                                           "attempts": MAX_ATTEMPTS}})
+    builds = Builds(SimpleNamespace(store=store))
+    assert builds._run("cut", rec.version) == "failed"
+    got = store.get("cut")
+    assert got.status == "failed" and got.meta["build"]["attempts"] == MAX_ATTEMPTS + 1
+    assert "each of 3 attempts" in got.meta["build"]["reason"]
+    assert builds._run("cut", rec.version) == "dropped"  # no longer building
+    builds.shutdown()
+    store.close()

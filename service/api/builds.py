@@ -9,8 +9,9 @@ object as a new version, ready, only if the upload is still the current version
 (`put(expect_version=...)`).  A failure is stored as status "failed" with its reason.
 
 At start the service resumes every object still "building" (a build cut off by a restart
-starts again from its stored upload; nothing half-built was ever stored).  A build that
-finds its object replaced or deleted drops its result.
+starts again from its stored upload; nothing half-built was ever stored); the fourth
+attempt of a build that every restart interrupted fails it instead.  A build that finds its
+object replaced or deleted drops its result.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
     from .state import Service
 
 log = logging.getLogger("service.api")
+MAX_ATTEMPTS = 3  # builds resumed after restarts before the build is failed
 
 
 class _Dropped(Exception):
@@ -99,7 +101,11 @@ class Builds:
         if rec.version != version or rec.status != "building":
             return "dropped"
         t0 = time.perf_counter()
-        build = {**rec.meta.get("build", {}), "started_at": utc_now()}
+        build = dict(rec.meta.get("build", {}))
+        build.update(started_at=utc_now(), attempts=int(build.get("attempts", 0)) + 1)
+        if build["attempts"] > MAX_ATTEMPTS:  # each attempt ended with the process
+            return self._fail(rec, build, f"the server stopped during each of {MAX_ATTEMPTS} "
+                              "attempts of this build; upload it again", t0)
 
         def progress(stage: str, fraction: float) -> None:
             build.update(stage=stage, progress=round(float(fraction), 3))

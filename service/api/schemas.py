@@ -66,6 +66,7 @@ class BuildInfo(BaseModel):
     started_at: str | None = None
     finished_at: str | None = None
     build_s: float | None = Field(None, description="seconds the build took")
+    attempts: int = Field(0, description="times the build started (a restart starts it again)")
     board_rms_px_median: float | None = Field(
         None, description="board builds: median reprojection error of the board's corners")
 

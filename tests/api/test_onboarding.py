@@ -104,6 +104,7 @@ def test_unposed_upload_is_built_through_a_kill_9(server, dtu_upload):
         assert slowest < 1.0, f"/healthz took {slowest:.2f} s during the build"
         b = info["build"]
         assert b["stage"] == "done" and b["progress"] == 1.0 and b["extent_estimated"]
+        assert b["attempts"] == 2  # the one cut off by kill -9, and the resumed one
         assert b["registered_views"] >= 9 and info["num_views"] == b["registered_views"]
         assert info["units"] == "sfm" and info["extent"]["diameter"] > 0
         assert sorted(info["image_names"] + b["unregistered_views"]) == sorted(images)
