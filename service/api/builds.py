@@ -120,8 +120,11 @@ class Builds:
             result = build_posed_manifest(manifest, images, min_views=svc.settings.min_views,
                                           progress=progress)
             progress("preparing the estimator", 0.8)
-            done = {**build, **result.info, "stage": "done", "progress": 1.0,
-                    "finished_at": utc_now(), "build_s": round(time.perf_counter() - t0, 2)}
+
+            def done() -> dict:
+                return {**build, **result.info, "stage": "done", "progress": 1.0,
+                        "finished_at": utc_now(), "build_s": round(time.perf_counter() - t0, 2)}
+
             kept = {v.image: stored.images[v.image] for v in result.manifest.views}
             store_posed(svc, result.manifest, kept, True, expect_version=version, build=done)
         except (_Dropped, ObjectChanged, ObjectNotFound):

@@ -7,6 +7,7 @@ made as a new version, ready, in place of that one (compare-and-set on the versi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -22,10 +23,11 @@ if TYPE_CHECKING:
 
 
 def store_posed(svc: Service, manifest: Manifest, images: dict[str, bytes], replace: bool, *,
-                expect_version: str | None = None, build: dict | None = None
+                expect_version: str | None = None, build: Callable[[], dict] | None = None
                 ) -> tuple[ObjectRecord, bool]:
     """Worker thread: decode + check, prepare the estimator, write the store (status ready),
-    cache.  `build` is what the build job did (kept in the record), for a built object."""
+    cache.  For a built object, `build()` (called just before the write) gives what the
+    build job did, kept in the record."""
     support, sizes = svc.decode_support(manifest, images)
     prepared = svc.prepare(support, "upload")
     frame = support.frame
@@ -44,7 +46,7 @@ def store_posed(svc: Service, manifest: Manifest, images: dict[str, bytes], repl
             "pose_projected_views": [i for i, d in enumerate(deviations) if d > POSE_EXACT],
             "max_pose_deviation": max(deviations)}
     if build is not None:
-        meta["build"] = build
+        meta["build"] = build()
     doc = manifest.model_dump(mode="json", exclude_none=True)
     record, created = svc.store.put(doc, {v.image: images[v.image] for v in manifest.views},
                                     svc.support_data(support, sizes), replace=replace,
