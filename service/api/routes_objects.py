@@ -8,6 +8,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
+from ..onboarding.build import upload_problems
 from ..overlay import encode_png
 from ..preview import contact_sheet
 from ..store import ObjectExists, ObjectRecord
@@ -120,6 +121,9 @@ async def _parse_upload(request: Request, svc: Service) -> tuple[Manifest, dict[
                  for k in images if k not in names]
     if errs:
         raise ApiProblem(422, "support images do not match the manifest's views", errs)
+    errs = upload_problems(manifest)
+    if errs:
+        raise ApiProblem(422, "this upload without poses cannot be built here", errs)
     return manifest, images
 
 

@@ -45,6 +45,24 @@ def _nothing(stage: str, fraction: float) -> None:
     return None
 
 
+def upload_problems(manifest: Manifest) -> list[tuple[str, str]]:
+    """(field, message) of what stops this server from building an unposed upload, checked
+    at upload: structure from motion needs pycolmap and takes at most its all-pairs count of
+    views."""
+    if manifest.posed or manifest.board is not None:
+        return []
+    try:
+        from ..sfm.mapping import MAX_ALL_PAIRS_VIEWS
+    except ImportError:
+        return [("manifest.views", "this server cannot estimate poses from plain photos "
+                 "(install the 'onboarding' extra, pycolmap): give every view a pose, or a "
+                 "board")]
+    if len(manifest.views) > MAX_ALL_PAIRS_VIEWS:
+        return [("manifest.views", f"{len(manifest.views)} views without poses; structure "
+                 f"from motion takes at most {MAX_ALL_PAIRS_VIEWS}")]
+    return []
+
+
 def needed_views(total: int, min_views: int) -> int:
     """The fewest registered views a build keeps: `min_views`, and half of the upload."""
     return max(min_views, math.ceil(total / 2))

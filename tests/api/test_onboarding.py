@@ -147,6 +147,9 @@ def test_mixed_poses_and_failed_builds(server, dtu_upload):
         bad_scale = dict(manifest, scale={"view_a": "x.jpg", "view_b": name_of(manifest),
                                           "distance": 1.0})
         assert_problem(upload(c, bad_scale, images), 422, "manifest.scale.view_a")
+        many = {"id": "many", "views": [{"image": f"m{i}.jpg", "K": K} for i in range(65)]}
+        assert_problem(upload(c, many, {f"m{i}.jpg": flat["n0.jpg"] for i in range(65)}),
+                       422, "manifest.views")  # structure from motion takes at most 64
         r = upload(c, {"id": "noise", "views": [{"image": n, "K": K} for n in flat]}, flat)
         assert r.status_code == 202, r.text
         info, _ = wait_for(c, "noise", lambda i: i["status"] != "building", 60)
