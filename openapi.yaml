@@ -933,8 +933,8 @@ components:
           description: required with poses; an unposed upload may leave it out (estimated)
         units:
           default: mm
-          description: units of poses, extent and scale; an unposed upload without scale is stored in
-            units 'sfm'
+          description: units of poses, extent, scale and board; an unposed upload with neither scale nor
+            board is stored in units 'sfm'
           maxLength: 16
           minLength: 1
           title: Units

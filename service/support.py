@@ -154,8 +154,9 @@ class Manifest(BaseModel):
     extent: Extent | None = Field(
         None, description="required with poses; an unposed upload may leave it out (estimated)")
     units: str = Field("mm", min_length=1, max_length=16,
-                       description="units of poses, extent and scale; an unposed upload "
-                                   "without scale is stored in units 'sfm'")
+                       description="units of poses, extent, scale and board; an unposed "
+                                   "upload with neither scale nor board is stored in units "
+                                   "'sfm'")
     up: list[float] | None = Field(None, min_length=3, max_length=3)
     scale: ScaleSpec | None = Field(None, description="unposed uploads: one known distance")
     board: BoardSpec | None = Field(
@@ -181,7 +182,8 @@ class Manifest(BaseModel):
 
     @model_validator(mode="after")
     def _all_or_no_poses(self) -> Manifest:
-        """Every view posed (extent required; scale and refine_focal refused) or none."""
+        """Every view posed (extent required; scale, board and refine_focal refused) or none
+        (a board excludes scale and refine_focal)."""
         posed = [v.pose is not None for v in self.views]
         errors: list[tuple[tuple, str]] = []
         if any(posed) and not all(posed):
