@@ -16,8 +16,13 @@ from service.sfm import (
     umeyama,
 )
 from service.sfm.align import ring_radius
+from service.sfm.consistency import agreement, pose_from_pair
 from service.sfm.evaluate import measure, select_views
-from service.sfm.matching import all_pairs, mutual_nearest
+from service.sfm.lighterglue import LighterGlue
+from service.sfm.matching import all_pairs, mutual_nearest, nearest_pairs
+from service.sfm.queries import left_out
+from service.sfm.selection import strongest
+from service.sfm.verify import VerifiedPair
 from tests.shared_data import DTU, needs_dtu
 
 
@@ -82,6 +87,84 @@ def test_mutual_nearest_keeps_mutual_pairs_above_the_floor():
     assert all_pairs(4) == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
 
 
+def test_nearest_pairs_links_each_view_to_its_best():
+    counts = np.array([[0, 9, 1, 5], [9, 0, 2, 1], [1, 2, 0, 7], [5, 1, 7, 0]])
+    assert nearest_pairs(counts, 1) == [(0, 1), (2, 3)]
+    assert nearest_pairs(counts, 2) == [(0, 1), (0, 3), (1, 2), (2, 3)]
+    assert nearest_pairs(counts, 3) == all_pairs(4)
+
+
+def _two_cameras():
+    K = np.array([[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]])
+    P1 = make_pose(np.eye(3), np.array([0.0, 0.0, 5.0]))
+    P2 = make_pose(_rotation([0, 1, 0], 25.0), np.array([-2.0, 0.1, 5.5]))
+    X = np.random.default_rng(1).uniform(-1, 1, (60, 3))
+
+    def project(P):
+        x = (X @ P[:, :3].T + P[:, 3]) @ K.T
+        return x[:, :2] / x[:, 2:]
+    return K, P1, P2, X, project(P1), project(P2)
+
+
+def test_agreement_counts_matches_on_the_epipolar_geometry_of_the_poses():
+    K, P1, P2, _, x1, x2 = _two_cameras()
+    assert agreement(P1, K, P2, K, x1, x2, 1.0) == 1.0
+    shuffled = x2[np.random.default_rng(2).permutation(len(x2))]  # wrong partners
+    assert agreement(P1, K, P2, K, x1, shuffled, 1.0) < 0.2
+    flipped = make_pose(_rotation([0, 1, 0], 180.0) @ P2[:, :3], P2[:, 3])  # a mirrored camera
+    assert agreement(P1, K, flipped, K, x1, x2, 1.0) < 0.2
+
+
+def test_pose_from_pair_recovers_the_unposed_view_by_pnp():
+    K, P1, P2, X, _, x2 = _two_cameras()
+    point_of = np.arange(len(X))
+    point_of[:10] = -1  # keypoints without a reconstructed point
+    matches = np.stack([np.arange(len(X)), np.arange(len(X))], 1)
+    pose, inliers = pose_from_pair(X, point_of, matches, x2, K, 2.0, 12)
+    np.testing.assert_allclose(pose, P2, atol=1e-4)
+    assert inliers == 50
+    assert pose_from_pair(X, point_of, matches[:20], x2, K, 2.0, 12) is None  # 10 < 12
+
+
+def test_strongest_keeps_each_views_most_confident_pairs():
+    def pair(i, j, confident):
+        import pycolmap
+
+        return VerifiedPair(i, j, np.zeros((0, 2), np.uint32), pycolmap.TwoViewGeometry(),
+                            confident)
+    pairs = [pair(0, 1, 50), pair(0, 2, 40), pair(0, 3, 12), pair(1, 2, 30), pair(2, 3, 20),
+             pair(1, 3, 5)]
+    kept = {(p.i, p.j) for p in strongest(pairs, 4, 1)}
+    assert kept == {(0, 1), (0, 2), (2, 3)}  # 0's and 1's best, 2's, 3's
+    kept2 = {(p.i, p.j) for p in strongest(pairs, 4, 2)}
+    assert kept2 == {(0, 1), (0, 2), (1, 2), (2, 3), (0, 3)}
+
+
+def test_lighterglue_matches_a_view_with_itself_shifted():
+    """The exported graph pairs each keypoint of a synthetic view with itself in a copy
+    shifted by 5 px (XFeat descriptors of a random texture)."""
+    from service.features.xfeat import XFeat
+    image = (np.random.default_rng(0).uniform(0, 255, (96, 128)) > 128).astype(np.uint8) * 255
+    image = np.repeat(cv2_blur(image)[..., None], 3, 2)
+    f = XFeat().extract(image, top_k=200)
+    m, score = LighterGlue().match(f.keypoints, f.descriptors, (128, 96),
+                                   f.keypoints + 5.0, f.descriptors, (128, 96))
+    assert len(m) > 0.8 * len(f.keypoints)
+    assert np.mean(m[:, 0] == m[:, 1]) > 0.95 and score.min() >= 0.1
+
+
+def cv2_blur(image):
+    import cv2
+
+    return cv2.GaussianBlur(image, (0, 0), 1.5)
+
+
+def test_left_out_spreads_the_queries():
+    views = list(range(10))
+    assert left_out(views, 4) == [0, 3, 6, 9]
+    assert left_out(views, 12) == views
+
+
 def test_estimate_poses_wants_2_to_64_views():
     view = SfmView(np.zeros((64, 64, 3), np.uint8), np.eye(3))
     for n in (1, 65):
@@ -92,11 +175,12 @@ def test_estimate_poses_wants_2_to_64_views():
 @needs_dtu
 @pytest.mark.slow
 def test_sfm_recovers_the_poses_of_unposed_dtu_views():
-    """10 DTU views (the support split's farthest-point order), poses dropped.  Measured:
-    10/10 registered, median rotation error 0.33 deg, median centre error 0.83 % of the ring
-    radius, 836 points, 6.3 s on 2 cores; the limits are about 3x those."""
-    m = measure("dtu", select_views("dtu", DTU, 10), SfmOptions(threads=1))
+    """10 DTU views (the support split's farthest-point order), poses dropped, each view
+    matched with its 3 nearest by MNN count (19 pairs).  Measured: 10/10 registered, median
+    rotation error 0.42 deg, median centre error 0.66 % of the ring radius, 1,111 points,
+    12 s on 2 busy cores; the limits are about 2-3x those."""
+    m = measure("dtu", select_views("dtu", DTU, 10), SfmOptions(threads=1, pairs_per_view=3))
     assert m.registered == 10
     assert m.median_rotation_deg < 1.0
-    assert m.median_centre_pct < 2.5
-    assert m.points > 400
+    assert m.median_centre_pct < 2.0
+    assert m.points > 500

@@ -39,7 +39,9 @@ class SfmMeasurement:
     median_centre_pct: float  # of the ring radius
     max_centre_pct: float
     ring_radius: float  # given units
+    pairs_matched: int
     pairs_verified: int
+    pairs_dropped: int  # verified, then contradicted by the reconstruction
     points: int
     wall_s: float
     timing_s: dict[str, float]
@@ -82,7 +84,8 @@ def measure(dataset: str, views: list[DtuView], options: SfmOptions | None = Non
     return SfmMeasurement(
         dataset, len(views), len(reg), len(reg) / len(views), float(np.median(rot)),
         float(np.max(rot)), float(np.median(centre)), float(np.max(centre)), radius,
-        result.pairs_verified, len(result.points), wall,
+        result.pairs_matched, result.pairs_verified, result.pairs_dropped, len(result.points),
+        wall,
         {k: round(v, 2) for k, v in result.timing_s.items()}, per_view,
         float(np.median([result.K[i][0, 0] / views[i].K[0, 0] for i in reg])) if len(reg)
         else float("nan"))
@@ -95,6 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", required=True)
     p.add_argument("--views", type=int, default=32)
     p.add_argument("--keypoints", type=int, default=SfmOptions.keypoints)
+    p.add_argument("--matcher", choices=["lighterglue", "mnn"], default=SfmOptions.matcher)
+    p.add_argument("--pairs-per-view", type=int, default=SfmOptions.pairs_per_view,
+                   help="views matched with each view (n - 1 or more: all pairs)")
+    p.add_argument("--min-confident", type=int, default=SfmOptions.min_confident)
+    p.add_argument("--seed-pairs", type=int, default=SfmOptions.seed_pairs)
+    p.add_argument("--threads", type=int, default=SfmOptions.threads, help="COLMAP threads")
     p.add_argument("--min-similarity", type=float, default=SfmOptions.min_similarity)
     p.add_argument("--ratio", type=float, default=SfmOptions.ratio)
     p.add_argument("--min-inliers", type=int, default=SfmOptions.min_inliers)
@@ -104,11 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the measurement here")
     a = p.parse_args(argv)
     views = select_views(a.dataset, a.root, a.views)
-    m = measure(a.dataset, views, SfmOptions(keypoints=a.keypoints,
-                                             min_similarity=a.min_similarity,
-                                             ratio=a.ratio, min_inliers=a.min_inliers,
-                                             ransac_trials=a.ransac_trials,
-                                             refine_focal=a.refine_focal), masks=a.masks)
+    opts = SfmOptions(keypoints=a.keypoints, matcher=a.matcher,
+                      pairs_per_view=a.pairs_per_view, min_confident=a.min_confident,
+                      seed_pairs=a.seed_pairs, threads=a.threads,
+                      min_similarity=a.min_similarity, ratio=a.ratio,
+                      min_inliers=a.min_inliers, ransac_trials=a.ransac_trials,
+                      refine_focal=a.refine_focal)
+    m = measure(a.dataset, views, opts, masks=a.masks)
     text = json.dumps(asdict(m), indent=2)
     print(text)
     if a.json:

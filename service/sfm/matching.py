@@ -28,3 +28,30 @@ def mutual_nearest(d1: np.ndarray, d2: np.ndarray, min_similarity: float,
 def all_pairs(n: int) -> list[tuple[int, int]]:
     """Every unordered pair (i < j) of `n` views."""
     return list(itertools.combinations(range(n), 2))
+
+
+def mutual_counts(descriptors: list[np.ndarray], min_similarity: float) -> np.ndarray:
+    """(n, n) number of mutual nearest neighbours at cosine >= `min_similarity` between
+    every two views' unit descriptors (symmetric, zero diagonal): how much two views
+    have in common, to choose the pairs a costlier matcher sees."""
+    n = len(descriptors)
+    counts = np.zeros((n, n), int)
+    for i, j in all_pairs(n):
+        counts[i, j] = counts[j, i] = len(mutual_nearest(descriptors[i], descriptors[j],
+                                                         min_similarity))
+    return counts
+
+
+def nearest_pairs(counts: np.ndarray, per_view: int) -> list[tuple[int, int]]:
+    """The pairs (i < j) that link each view to its `per_view` views with the highest
+    `counts` (either view's choice suffices); every pair when `per_view` reaches n - 1."""
+    n = len(counts)
+    if per_view >= n - 1:
+        return all_pairs(n)
+    scores = counts.astype(float).copy()
+    np.fill_diagonal(scores, -np.inf)
+    chosen = set()
+    for i in range(n):
+        for j in np.argsort(-scores[i], kind="stable")[:per_view]:
+            chosen.add((min(i, int(j)), max(i, int(j))))
+    return sorted(chosen)
