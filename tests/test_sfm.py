@@ -140,6 +140,24 @@ def test_strongest_keeps_each_views_most_confident_pairs():
     assert kept2 == {(0, 1), (0, 2), (1, 2), (2, 3), (0, 3)}
 
 
+def test_agreeing_group_keeps_the_pairs_that_pose_a_view_alike():
+    """Three pairs put a view within a few degrees of each other; a fourth, with more PnP
+    inliers than any one of them, puts it half a turn away (a front/back pair)."""
+    import pycolmap
+
+    from service.sfm.selection import _agreeing_group
+
+    def pair(j):
+        return VerifiedPair(0, j, np.zeros((0, 2), np.uint32), pycolmap.TwoViewGeometry(), 20)
+
+    def pose(deg):
+        return make_pose(_rotation([0, 1, 0], deg), np.zeros(3))
+    cands = [(pair(1), pose(30), 40), (pair(2), pose(33), 35), (pair(3), pose(27), 30),
+             (pair(4), pose(210), 60)]
+    assert [p.j for p in _agreeing_group(cands, 10.0)] == [1, 2, 3]
+    assert [p.j for p in _agreeing_group(cands, 2.0)] == [4]  # alone, the most inliers
+
+
 def test_lighterglue_matches_a_view_with_itself_shifted():
     """The exported graph pairs each keypoint of a synthetic view with itself in a copy
     shifted by 5 px (XFeat descriptors of a random texture)."""

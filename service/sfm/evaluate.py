@@ -8,7 +8,9 @@ Their poses are dropped, the SfM runs on the images and intrinsics, and the regi
 views' poses are aligned to the given ones by the similarity of their camera centres.
 Reported: the share registered, the median rotation error (degrees), the median
 camera-centre error as a percentage of the ring radius (the given centres' mean distance
-from their centroid) and the wall time.
+from their centroid) and the wall time.  With `--queries N`, N views left out of the
+support split are queried (the `cascade` estimator) with the recovered and with the given
+support poses (`queries`), and the median rotation errors are compared.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -24,8 +26,9 @@ import numpy as np
 
 from ..datasets import dtu, folder
 from ..datasets.dtu import DtuView
-from .align import aligned_pose_errors, ring_radius
-from .mapping import SfmOptions, SfmView, estimate_poses
+from .align import Similarity, aligned_pose_errors, ring_radius
+from .mapping import SfmOptions, SfmResult, SfmView, estimate_poses
+from .queries import QueryComparison, compare_queries
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class SfmMeasurement:
     timing_s: dict[str, float]
     rotation_deg: list[float | None]  # per view, None where not registered
     focal_ratio: float  # median estimated / given focal length (1 unless refined)
+    queries: QueryComparison | None = None  # left-out queries, recovered vs given poses
 
 
 def select_views(dataset: str, root: str | Path, count: int) -> list[DtuView]:
@@ -66,6 +70,13 @@ def _mask(view: DtuView) -> np.ndarray | None:
 def measure(dataset: str, views: list[DtuView], options: SfmOptions | None = None, *,
             masks: bool = False) -> SfmMeasurement:
     """Runs the SfM on `views` without their poses and compares with the given poses."""
+    return measure_result(dataset, views, options, masks=masks)[0]
+
+
+def measure_result(dataset: str, views: list[DtuView], options: SfmOptions | None = None, *,
+                   masks: bool = False) -> tuple[SfmMeasurement, SfmResult, Similarity | None]:
+    """`measure`, with the SfM's result and the similarity from its frame to the given one
+    (None with fewer than 3 views registered)."""
     inputs = [SfmView(v.read_image(), v.K, _mask(v) if masks else None) for v in views]
     t0 = time.perf_counter()
     result = estimate_poses(inputs, options)
@@ -73,15 +84,17 @@ def measure(dataset: str, views: list[DtuView], options: SfmOptions | None = Non
     reg = np.flatnonzero(result.registered)
     given = [v.pose for v in views]
     radius = ring_radius(given)
+    to_given = None
     if len(reg) >= 3:
         err = aligned_pose_errors([result.poses[i] for i in reg], [given[i] for i in reg])
         rot, centre = err.rotation_deg, 100.0 * err.centre / radius
+        to_given = err.similarity
     else:
         rot = centre = np.full(1, np.nan)
     per_view: list[float | None] = [None] * len(views)
     for k, i in enumerate(reg if len(reg) >= 3 else []):
         per_view[i] = round(float(rot[k]), 3)
-    return SfmMeasurement(
+    m = SfmMeasurement(
         dataset, len(views), len(reg), len(reg) / len(views), float(np.median(rot)),
         float(np.max(rot)), float(np.median(centre)), float(np.max(centre)), radius,
         result.pairs_matched, result.pairs_verified, result.pairs_dropped, len(result.points),
@@ -89,6 +102,7 @@ def measure(dataset: str, views: list[DtuView], options: SfmOptions | None = Non
         {k: round(v, 2) for k, v in result.timing_s.items()}, per_view,
         float(np.median([result.K[i][0, 0] / views[i].K[0, 0] for i in reg])) if len(reg)
         else float("nan"))
+    return m, result, to_given
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ransac-trials", type=int, default=SfmOptions.ransac_trials)
     p.add_argument("--refine-focal", action="store_true")
     p.add_argument("--masks", action="store_true", help="keypoints on the object masks only")
+    p.add_argument("--queries", type=int, default=0,
+                   help="left-out views to query with recovered and given poses (0: none)")
     p.add_argument("--json", type=Path, help="write the measurement here")
     a = p.parse_args(argv)
     views = select_views(a.dataset, a.root, a.views)
@@ -119,7 +135,10 @@ def main(argv: list[str] | None = None) -> int:
                       min_similarity=a.min_similarity, ratio=a.ratio,
                       min_inliers=a.min_inliers, ransac_trials=a.ransac_trials,
                       refine_focal=a.refine_focal)
-    m = measure(a.dataset, views, opts, masks=a.masks)
+    m, result, to_given = measure_result(a.dataset, views, opts, masks=a.masks)
+    if a.queries and to_given is not None:
+        m = replace(m, queries=compare_queries(a.dataset, a.root, a.views, result.poses,
+                                               result.K, to_given, a.queries))
     text = json.dumps(asdict(m), indent=2)
     print(text)
     if a.json:

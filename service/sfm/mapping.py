@@ -48,7 +48,7 @@ class SfmView:
 class SfmOptions:
     keypoints: int = 1024  # XFeat keypoints per view
     matcher: str = "lighterglue"  # or "mnn" (mutual nearest neighbours)
-    pairs_per_view: int = 8  # pairs matched: each view's best by MNN count (n - 1: all)
+    pairs_per_view: int = 6  # pairs matched: each view's best by MNN count (n - 1: all)
     retrieval_keypoints: int = 1024  # keypoints per view for those MNN counts
     min_score: float = 0.1  # LighterGlue: a match's assignment probability (its default)
     confident_score: float = 0.5  # LighterGlue: a confident match's probability
@@ -191,14 +191,20 @@ def _map(views: list[SfmView], feats: list[ViewKeypoints], pairs: list[VerifiedP
     return MappedModel(poses, Ks, points, point_of, len(models))
 
 
-def candidate_pairs(feats: list[ViewKeypoints], opts: SfmOptions) -> list[tuple[int, int]]:
-    """Each view's `pairs_per_view` views with the most mutual nearest neighbours among
-    their first `retrieval_keypoints` keypoints (XFeat orders them by score)."""
-    if opts.pairs_per_view >= len(feats) - 1:
-        return all_pairs(len(feats))
-    counts = mutual_counts([f.descriptors[:opts.retrieval_keypoints] for f in feats],
-                           opts.min_similarity)
-    return nearest_pairs(counts, opts.pairs_per_view)
+def _grow(views: list[SfmView], feats: list[ViewKeypoints], verified: list[VerifiedPair],
+          opts: SfmOptions) -> tuple[MappedModel, list[VerifiedPair]]:
+    """Mappings from each view's strongest pairs through the pairs each model supports,
+    until the set of pairs stops changing; the last model and its pairs."""
+    seeds = strongest(verified, len(views), opts.seed_pairs)
+    used = seeds
+    model = _map(views, feats, used, opts)
+    for _ in range(opts.growth_rounds):
+        nxt = supported(model, feats, verified, seeds, opts.selection_options())
+        if {(p.i, p.j) for p in nxt} == {(p.i, p.j) for p in used}:
+            break
+        used = nxt
+        model = _map(views, feats, used, opts)
+    return model, used
 
 
 def estimate_poses(views: list[SfmView], options: SfmOptions | None = None, *,
@@ -213,7 +219,12 @@ def estimate_poses(views: list[SfmView], options: SfmOptions | None = None, *,
                               masks=[v.mask for v in views], xfeat=xfeat)
     timing["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    candidates = candidate_pairs(feats, opts)
+    if opts.pairs_per_view >= len(views) - 1:
+        candidates = all_pairs(len(views))
+    else:
+        counts = mutual_counts([f.descriptors[:opts.retrieval_keypoints] for f in feats],
+                               opts.min_similarity)
+        candidates = nearest_pairs(counts, opts.pairs_per_view)
     timing["pairs"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sizes = [(v.image.shape[1], v.image.shape[0]) for v in views]
@@ -221,15 +232,7 @@ def estimate_poses(views: list[SfmView], options: SfmOptions | None = None, *,
     verified = verify_pairs(feats, sizes, cameras, candidates, opts.verify_options())
     timing["matching"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    seeds = strongest(verified, len(views), opts.seed_pairs)
-    used = seeds
-    model = _map(views, feats, used, opts)
-    for _ in range(opts.growth_rounds):
-        nxt = supported(model, feats, verified, seeds, opts.selection_options())
-        if {(p.i, p.j) for p in nxt} == {(p.i, p.j) for p in used}:
-            break
-        used = nxt
-        model = _map(views, feats, used, opts)
+    model, used = _grow(views, feats, verified, opts)
     timing["mapping"] = time.perf_counter() - t0
     return SfmResult(model.poses, model.points, model.Ks, len(verified), model.models, timing,
                      len(candidates), len(verified) - len(used), [(p.i, p.j) for p in used])

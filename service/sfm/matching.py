@@ -55,3 +55,4 @@ def nearest_pairs(counts: np.ndarray, per_view: int) -> list[tuple[int, int]]:
         for j in np.argsort(-scores[i], kind="stable")[:per_view]:
             chosen.add((min(i, int(j)), max(i, int(j))))
     return sorted(chosen)
+

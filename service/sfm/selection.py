@@ -12,7 +12,8 @@ uses the verified pairs the last model supports:
 - one view posed: the unposed view's pose from that pair alone (PnP of its matches to
   the model's points) agrees with its pose from the view's other such pairs; of the
   groups of pairs that agree (rotation within `pose_agreement_deg`), the one with the
-  most PnP inliers is kept when it has two pairs or one of the view's seed pairs;
+  most PnP inliers is kept when it has two pairs or one of the view's seed pairs; a
+  seed pair whose matches give no PnP pose is kept too (the mapper decides);
 - neither posed: a seed pair.
 """
 
@@ -94,6 +95,8 @@ def supported(model: MappedModel, feats: list[ViewKeypoints], pairs: list[Verifi
                                    model.Ks[u], o.max_error_px, o.min_pnp_inliers)
             if found is not None:
                 candidates.setdefault(u, []).append((p, *found))
+            elif (p.i, p.j) in seed_keys:  # no evidence either way: the mapper decides
+                keep.add((p.i, p.j))
         elif (p.i, p.j) in seed_keys:
             keep.add((p.i, p.j))
     for group in candidates.values():
