@@ -197,7 +197,12 @@ def test_sfm_recovers_the_poses_of_unposed_dtu_views():
     matched with its 3 nearest by MNN count (19 pairs).  Measured: 10/10 registered, median
     rotation error 0.42 deg, median centre error 0.66 % of the ring radius, 1,111 points,
     12 s on 2 busy cores; the limits are about 2-3x those."""
-    m = measure("dtu", select_views("dtu", DTU, 10), SfmOptions(threads=1, pairs_per_view=3))
+    heard = []
+    m = measure("dtu", select_views("dtu", DTU, 10), SfmOptions(threads=1, pairs_per_view=3),
+                progress=lambda stage, f: heard.append((stage, f)))
+    assert [s for s, _ in heard if s != "matching"] == ["features", "pairs", "mapping"]
+    fractions = [f for _, f in heard]
+    assert fractions == sorted(fractions) and 0.15 < fractions[-2] < 0.9
     assert m.registered == 10
     assert m.median_rotation_deg < 1.0
     assert m.median_centre_pct < 2.0

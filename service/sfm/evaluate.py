@@ -68,18 +68,19 @@ def _mask(view: DtuView) -> np.ndarray | None:
 
 
 def measure(dataset: str, views: list[DtuView], options: SfmOptions | None = None, *,
-            masks: bool = False) -> SfmMeasurement:
+            masks: bool = False, progress=None) -> SfmMeasurement:
     """Runs the SfM on `views` without their poses and compares with the given poses."""
-    return measure_result(dataset, views, options, masks=masks)[0]
+    return measure_result(dataset, views, options, masks=masks, progress=progress)[0]
 
 
 def measure_result(dataset: str, views: list[DtuView], options: SfmOptions | None = None, *,
-                   masks: bool = False) -> tuple[SfmMeasurement, SfmResult, Similarity | None]:
+                   masks: bool = False, progress=None
+                   ) -> tuple[SfmMeasurement, SfmResult, Similarity | None]:
     """`measure`, with the SfM's result and the similarity from its frame to the given one
     (None with fewer than 3 views registered)."""
     inputs = [SfmView(v.read_image(), v.K, _mask(v) if masks else None) for v in views]
     t0 = time.perf_counter()
-    result = estimate_poses(inputs, options)
+    result = estimate_poses(inputs, options, progress=progress)
     wall = time.perf_counter() - t0
     reg = np.flatnonzero(result.registered)
     given = [v.pose for v in views]

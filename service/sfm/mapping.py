@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -207,17 +208,34 @@ def _grow(views: list[SfmView], feats: list[ViewKeypoints], verified: list[Verif
     return model, used
 
 
+Progress = Callable[[str, float], None]
+PROGRESS_SHARES = {"features": 0.0, "pairs": 0.1, "matching": 0.15, "mapping": 0.9}
+
+
 def estimate_poses(views: list[SfmView], options: SfmOptions | None = None, *,
-                   xfeat: XFeat | None = None) -> SfmResult:
-    """Poses of `views` (2..64) in one SfM frame; views outside the largest model are None."""
+                   xfeat: XFeat | None = None, progress: Progress | None = None) -> SfmResult:
+    """Poses of `views` (2..64) in one SfM frame; views outside the largest model are None.
+    `progress(stage, fraction)`, when given, hears each stage start (`PROGRESS_SHARES`)
+    and each matched pair, the fraction of the whole done (rough shares of the time)."""
     opts = options or SfmOptions()
     if not 2 <= len(views) <= MAX_ALL_PAIRS_VIEWS:
         raise ValueError(f"need 2..{MAX_ALL_PAIRS_VIEWS} views, got {len(views)}")
+
+    def report(stage: str, within: float = 0.0) -> None:
+        if progress is not None:
+            stages = list(PROGRESS_SHARES)
+            start = PROGRESS_SHARES[stage]
+            end = (PROGRESS_SHARES[stages[stages.index(stage) + 1]]
+                   if stage != stages[-1] else 1.0)
+            progress(stage, start + within * (end - start))
+
     timing = {}
+    report("features")
     t0 = time.perf_counter()
     feats = extract_keypoints([v.image for v in views], opts.keypoints,
                               masks=[v.mask for v in views], xfeat=xfeat)
     timing["features"] = time.perf_counter() - t0
+    report("pairs")
     t0 = time.perf_counter()
     if opts.pairs_per_view >= len(views) - 1:
         candidates = all_pairs(len(views))
@@ -226,11 +244,14 @@ def estimate_poses(views: list[SfmView], options: SfmOptions | None = None, *,
                                opts.min_similarity)
         candidates = nearest_pairs(counts, opts.pairs_per_view)
     timing["pairs"] = time.perf_counter() - t0
+    report("matching")
     t0 = time.perf_counter()
     sizes = [(v.image.shape[1], v.image.shape[0]) for v in views]
     cameras = [_camera(v.K, v.image.shape) for v in views]
-    verified = verify_pairs(feats, sizes, cameras, candidates, opts.verify_options())
+    verified = verify_pairs(feats, sizes, cameras, candidates, opts.verify_options(),
+                            lambda k: report("matching", k / len(candidates)))
     timing["matching"] = time.perf_counter() - t0
+    report("mapping")
     t0 = time.perf_counter()
     model, used = _grow(views, feats, verified, opts)
     timing["mapping"] = time.perf_counter() - t0

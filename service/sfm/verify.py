@@ -68,15 +68,18 @@ def match_pair(feats: list[ViewKeypoints], sizes: list[tuple[int, int]], i: int,
 
 def verify_pairs(feats: list[ViewKeypoints], sizes: list[tuple[int, int]],
                  cameras: list[pycolmap.Camera], pairs: list[tuple[int, int]],
-                 o: VerifyOptions) -> list[VerifiedPair]:
+                 o: VerifyOptions, done=None) -> list[VerifiedPair]:
     """The `pairs` (i < j) that pass; `sizes` are the views' (width, height), `cameras`
-    COLMAP's (pixel centres at half-integers, as the keypoints are shifted here)."""
+    COLMAP's (pixel centres at half-integers, as the keypoints are shifted here).
+    `done(k)`, when given, is called after the k-th pair."""
     if o.matcher not in ("lighterglue", "mnn"):
         raise ValueError(f"unknown matcher {o.matcher!r}")
     glue = LighterGlue() if o.matcher == "lighterglue" else None
     geo = _geometry_options(o)
     out = []
-    for i, j in pairs:
+    for k, (i, j) in enumerate(pairs):
+        if done is not None and k:
+            done(k)
         m, score = match_pair(feats, sizes, i, j, o, glue)
         if len(m) < o.min_inliers:
             continue
