@@ -195,8 +195,8 @@ def test_estimate_poses_wants_2_to_64_views():
 def test_sfm_recovers_the_poses_of_unposed_dtu_views():
     """10 DTU views (the support split's farthest-point order), poses dropped, each view
     matched with its 3 nearest by MNN count (19 pairs).  Measured: 10/10 registered, median
-    rotation error 0.42 deg, median centre error 0.66 % of the ring radius, 1,111 points,
-    12 s on 2 busy cores; the limits are about 2-3x those."""
+    rotation error 0.26 deg, median centre error 0.59 % of the ring radius, 1,817 points,
+    12 s on 2 busy cores; the limits are about 3x those."""
     heard = []
     m = measure("dtu", select_views("dtu", DTU, 10), SfmOptions(threads=1, pairs_per_view=3),
                 progress=lambda stage, f: heard.append((stage, f)))
@@ -204,6 +204,6 @@ def test_sfm_recovers_the_poses_of_unposed_dtu_views():
     fractions = [f for _, f in heard]
     assert fractions == sorted(fractions) and 0.15 < fractions[-2] < 0.9
     assert m.registered == 10
-    assert m.median_rotation_deg < 1.0
+    assert m.median_rotation_deg < 0.8
     assert m.median_centre_pct < 2.0
-    assert m.points > 500
+    assert m.points > 600

@@ -124,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-inliers", type=int, default=SfmOptions.min_inliers)
     p.add_argument("--ransac-trials", type=int, default=SfmOptions.ransac_trials)
     p.add_argument("--refine-focal", action="store_true")
+    p.add_argument("--no-two-view-tracks", dest="two_view_tracks", action="store_false",
+                   help="leave points seen in two views only untriangulated (COLMAP's default)")
     p.add_argument("--masks", action="store_true", help="keypoints on the object masks only")
     p.add_argument("--queries", type=int, default=0,
                    help="left-out views to query with recovered and given poses (0: none)")
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
                       seed_pairs=a.seed_pairs, threads=a.threads,
                       min_similarity=a.min_similarity, ratio=a.ratio,
                       min_inliers=a.min_inliers, ransac_trials=a.ransac_trials,
-                      refine_focal=a.refine_focal)
+                      two_view_tracks=a.two_view_tracks, refine_focal=a.refine_focal)
     m, result, to_given = measure_result(a.dataset, views, opts, masks=a.masks)
     if a.queries and to_given is not None:
         m = replace(m, queries=compare_queries(a.dataset, a.root, a.views, result.poses,

@@ -35,7 +35,7 @@ from .matching import all_pairs, mutual_counts, nearest_pairs
 from .selection import MappedModel, SelectionOptions, strongest, supported
 from .verify import VerifiedPair, VerifyOptions, verify_pairs
 
-MAX_ALL_PAIRS_VIEWS = 64  # beyond this, all-pairs matching is too slow
+MAX_ALL_PAIRS_VIEWS = 64  # the most views one call takes
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,7 @@ class SfmOptions:
     min_pnp_inliers: int = 12  # PnP inliers of a view's pose from one pair
     min_abs_pose_inliers: int = 15  # COLMAP's 2D-3D inliers to register a view (its: 30)
     min_init_inliers: int = 100  # COLMAP's inliers of the initial pair (its default)
+    two_view_tracks: bool = True  # triangulate points seen in two views only (COLMAP: no)
     refine_focal: bool = False  # let bundle adjustment refine each view's focal length
     threads: int = -1  # COLMAP threads (-1: all cores)
     seed: int = 0  # COLMAP's random seed (runs repeat exactly with one thread)
@@ -153,6 +154,7 @@ def _mapper_options(opts: SfmOptions) -> pycolmap.IncrementalPipelineOptions:
     o.min_num_matches = opts.min_inliers
     o.mapper.abs_pose_min_num_inliers = opts.min_abs_pose_inliers
     o.mapper.init_min_num_inliers = opts.min_init_inliers
+    o.triangulation.ignore_two_view_tracks = not opts.two_view_tracks
     o.num_threads = opts.threads
     o.random_seed = opts.seed
     return o
