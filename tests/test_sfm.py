@@ -177,6 +177,23 @@ def cv2_blur(image):
     return cv2.GaussianBlur(image, (0, 0), 1.5)
 
 
+def test_acceptance_checks_each_target():
+    from dataclasses import replace
+
+    from service.sfm.evaluate import SfmMeasurement, acceptance
+    from service.sfm.queries import QueryComparison
+
+    m = SfmMeasurement("folder", 32, 31, 31 / 32, 0.4, 1.0, 0.6, 1.5, 3.8, 124, 70, 12, 3712,
+                       68.0, {}, [], 1.0)
+    assert acceptance(m) == dict.fromkeys(
+        ["registered_share", "median_rotation_deg", "median_centre_pct", "wall_s"], True)
+    worse = replace(m, registered=30, registered_share=30 / 32, wall_s=130.0,
+                    queries=QueryComparison("cascade", [], 31, [], [], 2.0, 3.5, 1.5))
+    assert acceptance(worse) == {"registered_share": False, "median_rotation_deg": True,
+                                 "median_centre_pct": True, "wall_s": False,
+                                 "query_difference_deg": False}
+
+
 def test_left_out_spreads_the_queries():
     views = list(range(10))
     assert left_out(views, 4) == [0, 3, 6, 9]

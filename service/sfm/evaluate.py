@@ -10,7 +10,8 @@ Reported: the share registered, the median rotation error (degrees), the median
 camera-centre error as a percentage of the ring radius (the given centres' mean distance
 from their centroid) and the wall time.  With `--queries N`, N views left out of the
 support split are queried (the `cascade` estimator) with the recovered and with the given
-support poses (`queries`), and the median rotation errors are compared.
+support poses (`queries`), and the median rotation errors are compared.  `acceptance`
+says which of issue 28's targets the run meets.
 """
 
 from __future__ import annotations
@@ -51,6 +52,28 @@ class SfmMeasurement:
     rotation_deg: list[float | None]  # per view, None where not registered
     focal_ratio: float  # median estimated / given focal length (1 unless refined)
     queries: QueryComparison | None = None  # left-out queries, recovered vs given poses
+    acceptance: dict[str, bool] | None = None  # issue 28's targets (`acceptance`)
+
+
+TARGETS = {"registered_share": 0.95, "median_rotation_deg": 1.0, "median_centre_pct": 1.0,
+           "wall_s": 120.0, "query_difference_deg": 1.0}
+
+
+def acceptance(m: SfmMeasurement) -> dict[str, bool]:
+    """Issue 28's targets for an unposed support set: at least 95 % registered, median
+    rotation error <= 1 deg and centre error <= 1 % of the ring radius, <= 120 s, and (when
+    measured) left-out queries at most 1 deg worse in median rotation than with the given
+    poses."""
+    out = {
+        "registered_share": m.registered_share >= TARGETS["registered_share"],
+        "median_rotation_deg": m.median_rotation_deg <= TARGETS["median_rotation_deg"],
+        "median_centre_pct": m.median_centre_pct <= TARGETS["median_centre_pct"],
+        "wall_s": m.wall_s <= TARGETS["wall_s"],
+    }
+    if m.queries is not None:
+        out["query_difference_deg"] = (m.queries.median_difference_deg
+                                       <= TARGETS["query_difference_deg"])
+    return out
 
 
 def select_views(dataset: str, root: str | Path, count: int) -> list[DtuView]:
@@ -142,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.queries and to_given is not None:
         m = replace(m, queries=compare_queries(a.dataset, a.root, a.views, result.poses,
                                                result.K, to_given, a.queries))
+    m = replace(m, acceptance=acceptance(m))
     text = json.dumps(asdict(m), indent=2)
     print(text)
     if a.json:
