@@ -175,10 +175,12 @@ def ablation_table(abl: dict, limit: int) -> str:
             _pct(_mean(rows, "prj5")), f"{rot:.1f}", f"{_mean(rows, 'ms_per_query'):.0f}",
             f"{rss:.0f}" if rss else "-"]) + " |")
     return "\n".join(lines) + (f"\n\nLM-O objects 1, 5, 12 at 32 shots, first {limit} queries "
-                               "per object; `K` candidates are refined and the best kept; "
-                               "`stages = 0` is the best hypothesis unrefined, 1 after the "
-                               "PnP stage, 2 after the 320-px featuremetric stage, 3 (the "
-                               "default) after the 640-px one.")
+                               "per object; `K` candidates are refined and the best, "
+                               "averaged with those that agree with it, kept; `stages = 0` "
+                               "is the hypotheses unrefined, 1 after the PnP stage, 2 after "
+                               "the 320-px featuremetric stage, 3 (the default) after the "
+                               "640-px one; ms/query were measured with other jobs on the "
+                               "2 cores (see the benchmark for speed).")
 
 
 # ------------------------------------------------------------------ figures
