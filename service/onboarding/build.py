@@ -135,7 +135,9 @@ def _from_sfm(manifest: Manifest, images: dict[str, np.ndarray], min_views: int,
     t0 = time.perf_counter()
     progress("structure from motion", 0.05)
     views = [SfmView(images[v.image], np.asarray(v.K, float)) for v in manifest.views]
-    result = estimate_poses(views, SfmOptions(refine_focal=manifest.refine_focal))
+    result = estimate_poses(views, SfmOptions(refine_focal=manifest.refine_focal),
+                            progress=lambda stage, f: progress(
+                                f"structure from motion: {stage}", 0.05 + 0.55 * f))
     reg = [i for i, p in enumerate(result.poses) if p is not None]
     need = needed_views(len(views), min_views)
     if len(reg) < need:

@@ -91,7 +91,8 @@ def test_unposed_upload_is_built_through_a_kill_9(server, dtu_upload):
         p = assert_problem(c.post("/objects/dtu-unposed/pose", data=d, files=f), 409,
                            "path.object_id")
         assert p["type"].endswith("object-not-ready") and "building" in p["errors"][0]["message"]
-        wait_for(c, "dtu-unposed", lambda i: i["build"]["stage"] == "structure from motion")
+        wait_for(c, "dtu-unposed",
+                 lambda i: i["build"]["stage"].startswith("structure from motion"))
     server.stop(kill=True)  # mid-reconstruction
     server.start()
     with server.client() as c:
