@@ -28,7 +28,6 @@ from service.estimators import EstimatorOptions, build_estimator
 from service.estimators.cascade import consensus
 from service.evaluate import bop_queries
 from service.features.sparse_model import match_to_model
-from service.features.xfeat import sample_map
 from service.geometry import project_points
 from service.support import read_image
 
@@ -41,11 +40,7 @@ def candidate_scores(est, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) 
     out: dict[str, float] = {}
     pts = est._visible_points(pose_n)
     for size in (320, 640):
-        warp = est._crop_at(K, pose_n, size)
-        desc, _, _, scale = est.xfeat.dense(est._crop_image(image, warp, pose_n))
-        uv = project_points(warp.K, warp.pose_to_crop(pose_n), est.model.points[pts])
-        cos = np.einsum("ij,ij->i", sample_map(desc, uv / scale),
-                        est.scaled.get(size, est.model.point_descriptors)[pts])
+        cos = est.point_cosines(image, K, pose_n, pts, size)
         for floor in (0.6, 0.7, 0.8):
             out[f"share>{floor}@{size}"] = float(np.mean(cos > floor))
         out[f"count>0.7@{size}"] = float(np.sum(cos > 0.7))

@@ -151,6 +151,7 @@ class FeatureCascadeOptions(EstimatorParams):
 
 
 FORMAT_VERSION = 2
+log = logging.getLogger(__name__)
 
 
 def consensus(stage_lists: list[list[np.ndarray]], max_deg: float,
@@ -169,7 +170,6 @@ def consensus(stage_lists: list[list[np.ndarray]], max_deg: float,
     if len(agree) < 2:
         return stage_lists[0]
     return [mean_pose([s[i] for s in agree]) for i in range(len(stage_lists[0]))]
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -386,12 +386,19 @@ class FeatureCascadeEstimator(Estimator):
         pts = self._visible_points(pose_n)
         if len(pts) == 0:
             return 0.0
-        warp = self._crop_at(K, pose_n)
+        cos = self.point_cosines(image, K, pose_n, pts)
+        return float(np.mean(cos > self.cfg.verify_cos))
+
+    def point_cosines(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+                      pts: np.ndarray, size: int | None = None) -> np.ndarray:
+        """(len(pts),) cosines between the model points' descriptors (those read at `size`
+        for a size with its own, `scaled`) and XFeat's dense map of a `size`-px crop cut at
+        the pose, at the points' projections."""
+        warp = self._crop_at(K, pose_n, size)
         desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
-        q = sample_map(desc, uv / scale)
-        cos = np.einsum("ij,ij->i", q, self.model.point_descriptors[pts])
-        return float(np.mean(cos > self.cfg.verify_cos))
+        own = self.scaled.get(warp.size, self.model.point_descriptors)
+        return np.einsum("ij,ij->i", sample_map(desc, uv / scale), own[pts])
 
     def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) -> list[np.ndarray]:
         """The pose after each cascade stage.  A PnP stage re-cuts the crop at the current
