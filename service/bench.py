@@ -54,6 +54,8 @@ PROFILES: dict[str, tuple[str, int, dict]] = {
     "paper-arena": ("paper", 3, {"arena": True}),
     # the default estimator: XFeat, the sparse model, the PnP and featuremetric stages
     "cascade": ("shipped", 3, {"estimator": "cascade"}),
+    # the same with its independent steps one after the other instead of on two threads
+    "cascade-serial": ("shipped", 3, {"estimator": "cascade", "parallel": 1}),
 }
 # "initialiser": an init="template" profile's nearest-view phases (its template_* timings)
 # the learned profiles' phases, then the default cascade's (proposals, hypotheses, stages)

@@ -41,9 +41,11 @@ hypotheses.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import IO
 
@@ -146,12 +148,23 @@ class FeatureCascadeOptions(EstimatorParams):
     min_score: float = Field(0.3, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
+    parallel: int = Field(2, ge=1, le=16, description="threads the independent steps of a "
+                          "query run on (the two detectors, the hypotheses, the K "
+                          "refinements); 1: one after the other")
     threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
 
 
 FORMAT_VERSION = 2
 log = logging.getLogger(__name__)
+
+
+@functools.cache
+def _pool(workers: int) -> ThreadPoolExecutor | None:
+    """One thread pool per size, shared by the estimators of every object (no pool for 1).
+    Its tasks never wait on the pool themselves, so queries in flight together cannot
+    deadlock it."""
+    return None if workers <= 1 else ThreadPoolExecutor(workers, thread_name_prefix="cascade")
 
 
 def consensus(stage_lists: list[list[np.ndarray]], max_deg: float,
@@ -242,6 +255,7 @@ class FeatureCascadeEstimator(Estimator):
         self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         self.prepared = FeaturePrepared(self.model, self.scaled, None if self.learned is None
                                         else self.learned.prepared, self._build_settings())
+        self._pool = _pool(self.cfg.parallel)
         self.build_ms = (time.perf_counter() - t0) * 1000.0
 
     _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
@@ -346,10 +360,19 @@ class FeatureCascadeEstimator(Estimator):
         pad = 0.1 * (hi - lo)
         return grey_outside_box(crop, np.r_[lo - pad, hi + pad])
 
-    def _features(self, image: np.ndarray, warp, top_k: int, pose_n: np.ndarray | None = None):
+    def _features(self, image: np.ndarray, warp, top_k: int, pose_n: np.ndarray | None = None,
+                  maps: tuple | None = None):
+        """XFeat keypoints in the crop's disk; `maps`: XFeat's maps of this very crop, when
+        already computed."""
         mask = crop_disk_mask(warp, image.shape, 0.5 * warp.size * min(1.0, 1.15 * self.cfg.fill))
-        return self.xfeat.extract(self._crop_image(image, warp, pose_n), top_k=top_k,
-                                  threshold=self.cfg.threshold, mask=mask)
+        if maps is None:
+            maps = self.xfeat.dense(self._crop_image(image, warp, pose_n))
+        return self.xfeat.keypoints(maps, top_k, self.cfg.threshold, mask)
+
+    def _maps(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+              size: int | None = None) -> tuple:
+        """XFeat's maps of the `size`-px crop cut at the pose."""
+        return self.xfeat.dense(self._crop_image(image, self._crop_at(K, pose_n, size), pose_n))
 
     # -- hypotheses, verification, refinement -------------------------------------------------
 
@@ -378,38 +401,44 @@ class FeatureCascadeEstimator(Estimator):
             near = np.array([int(np.argmax(self.view_dirs @ d))])
         return np.unique(self.model.point_of[np.isin(self.model.view_of, near)])
 
-    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) -> float:
+    def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+               maps: tuple | None = None) -> float:
         """Share of the model points the pose should see whose dense descriptor, in a crop
-        cut at the pose, agrees with theirs (cosine above `verify_cos`)."""
+        cut at the pose (`maps`: its XFeat maps when already computed), agrees with theirs
+        (cosine above `verify_cos`)."""
         if pose_n[2, 3] <= 0 or len(self.model) == 0:
             return 0.0
         pts = self._visible_points(pose_n)
         if len(pts) == 0:
             return 0.0
-        cos = self.point_cosines(image, K, pose_n, pts)
+        cos = self.point_cosines(image, K, pose_n, pts, maps=maps)
         return float(np.mean(cos > self.cfg.verify_cos))
 
     def point_cosines(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
-                      pts: np.ndarray, size: int | None = None) -> np.ndarray:
+                      pts: np.ndarray, size: int | None = None,
+                      maps: tuple | None = None) -> np.ndarray:
         """(len(pts),) cosines between the model points' descriptors (those read at `size`
         for a size with its own, `scaled`) and XFeat's dense map of a `size`-px crop cut at
         the pose, at the points' projections."""
         warp = self._crop_at(K, pose_n, size)
-        desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
+        desc, _, _, scale = maps if maps is not None else self._maps(image, K, pose_n, size)
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
         own = self.scaled.get(warp.size, self.model.point_descriptors)
         return np.einsum("ij,ij->i", sample_map(desc, uv / scale), own[pts])
 
-    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray) -> list[np.ndarray]:
+    def refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+               maps: tuple | None = None) -> list[np.ndarray]:
         """The pose after each cascade stage.  A PnP stage re-cuts the crop at the current
         pose, matches its keypoints to the model points that pose sees, keeps the matches
         within the stage's radius of their point's projection and solves PnP with a quarter
-        of it; a featuremetric stage aligns the dense descriptors (`featuremetric`)."""
+        of it; a featuremetric stage aligns the dense descriptors (`featuremetric`).
+        `maps`: XFeat's maps of the `crop_size` crop cut at `pose_n` (its verification's)."""
         out = []
         radii, sizes = self._stages()
         for r in radii:
             warp = self._crop_at(K, pose_n)
-            feats = self._features(image, warp, self.cfg.query_keypoints, pose_n)
+            feats = self._features(image, warp, self.cfg.query_keypoints, pose_n, maps)
+            maps = None
             if len(feats) and len(self.model):
                 new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
                                      px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
@@ -450,21 +479,67 @@ class FeatureCascadeEstimator(Estimator):
 
     def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
         """(centre px, sphere diameter px) of the object: the learned detector's peak its
-        selector verifies first, the template detector's refined best and its raw peaks."""
-        out = []
+        selector verifies first, the template detector's refined best and its raw peaks.
+        The two detectors run side by side (`parallel`)."""
+        learned = None
         if self.learned is not None:
-            pipe, prep = self.learned.pipeline, self.learned.prepared
-            dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
-            if dets:
-                best, _ = pipe.verify(prep, image, K, dets)
-                out.append((best.center, best.scale * CROP_FILL * pipe.cfg.crop_size))
+            learned = (self._pool.submit(self._learned_proposal, image, K) if self._pool
+                       else self._learned_proposal(image, K))
         cands = self.detector.candidates(image, K)
         found = self.detector.locate(image, K, cands=cands)
+        out = []
+        if learned is not None:
+            out += learned.result() if self._pool else learned
         if found is not None:
             out.append((found[1], found[2] * CROP_FILL * CROP_SIZE))
         for _, centre, scale in cands[: self.cfg.proposals]:
             out.append((centre, scale * CROP_FILL * CROP_SIZE))
         return out
+
+    def _learned_proposal(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray,
+                                                                               float]]:
+        pipe, prep = self.learned.pipeline, self.learned.prepared
+        dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
+        if not dets:
+            return []
+        best, _ = pipe.verify(prep, image, K, dets)
+        return [(best.center, best.scale * CROP_FILL * pipe.cfg.crop_size)]
+
+    def _map(self, fn, items: list) -> list:
+        """`fn` over `items` in order, on the pool when there is one.  Every step is
+        deterministic (OpenCV's RANSAC seeds itself per call), so the results do not depend
+        on which thread ran them."""
+        return list(self._pool.map(fn, items)) if self._pool else [fn(x) for x in items]
+
+    def _hypothesis(self, image: np.ndarray, K: np.ndarray,
+                    proposal: tuple[np.ndarray, float]) -> tuple[float, np.ndarray, tuple] | None:
+        """(score, pose, the XFeat maps it was verified on) by PnP on a ray crop around a
+        proposal; None when PnP fails."""
+        centre, diam = proposal
+        s = self.cfg.crop_size
+        warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)
+        pose_n = self._solve(self._features(image, warp, self.cfg.query_keypoints), warp)
+        return None if pose_n is None else self._verified(image, K, pose_n)
+
+    def _verified(self, image: np.ndarray, K: np.ndarray,
+                  pose_n: np.ndarray) -> tuple[float, np.ndarray, tuple | None]:
+        if pose_n[2, 3] <= 0:
+            return 0.0, pose_n, None
+        maps = self._maps(image, K, pose_n)
+        return self.verify(image, K, pose_n, maps), pose_n, maps
+
+    def _refined(self, image: np.ndarray, K: np.ndarray,
+                 hyp: tuple[float, np.ndarray, tuple | None]) -> tuple[float, list[np.ndarray]]:
+        """(score, [hypothesis pose, pose after each stage]) of one hypothesis; the stages'
+        poses are the hypothesis' when the refined pose verifies worse."""
+        score0, pose0, maps = hyp
+        stages = self.refine(image, K, pose0, maps)
+        if not stages:  # stages = 0: the hypothesis as it is
+            return score0, [pose0]
+        score = self.verify(image, K, stages[-1])
+        if score < score0:
+            return score0, [pose0] * (len(stages) + 1)
+        return score, [pose0, *stages]
 
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
         K = np.asarray(K, float)
@@ -477,19 +552,14 @@ class FeatureCascadeEstimator(Estimator):
             props = []
             for p in np.asarray(prior, float).reshape(-1, 3, 4):
                 pose_n = self.frame.normalise_pose(p)
-                hyps.append((self.verify(image, K, pose_n), pose_n))
+                hyps.append(self._verified(image, K, pose_n))
         else:
             props = self._proposals(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
 
         t = time.perf_counter()
-        s = self.cfg.crop_size
-        for centre, diam in props:
-            warp = ray_crop(K, centre, diam / (self.cfg.fill * s), size=s)
-            feats = self._features(image, warp, self.cfg.query_keypoints)
-            pose_n = self._solve(feats, warp)
-            if pose_n is not None:
-                hyps.append((self.verify(image, K, pose_n), pose_n))
+        hyps += [h for h in self._map(lambda p: self._hypothesis(image, K, p), props)
+                 if h is not None]
         timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
         if not hyps:
             timing["total"] = sum(timing.values())
@@ -497,16 +567,7 @@ class FeatureCascadeEstimator(Estimator):
 
         t = time.perf_counter()
         hyps.sort(key=lambda h: -h[0])
-        cands = []
-        for score0, pose0 in hyps[: self.options.top_k]:
-            stages = self.refine(image, K, pose0)
-            if not stages:  # stages = 0: the hypothesis as it is
-                cands.append((score0, [pose0]))
-                continue
-            score = self.verify(image, K, stages[-1])
-            if score < score0:
-                stages, score = [pose0] * len(stages), score0
-            cands.append((score, [pose0, *stages]))
+        cands = self._map(lambda h: self._refined(image, K, h), hyps[: self.options.top_k])
         cands.sort(key=lambda c: -c[0])
         score = cands[0][0]
         stages = consensus([c[1] for c in cands], self.cfg.consensus_deg,

@@ -136,7 +136,13 @@ class XFeat:
     def extract(self, image: np.ndarray, top_k: int = 2048, threshold: float = 0.05,
                 mask: np.ndarray | None = None) -> Features:
         """Sparse features of an RGB uint8 image; `mask` (H, W) keeps keypoints where > 0."""
-        desc, heat, rel, scale = self.dense(image)
+        return self.keypoints(self.dense(image), top_k, threshold, mask)
+
+    @staticmethod
+    def keypoints(maps: tuple, top_k: int = 2048, threshold: float = 0.05,
+                  mask: np.ndarray | None = None) -> Features:
+        """Sparse features from `dense(image)`'s maps (see `extract`)."""
+        desc, heat, rel, scale = maps
         kp = nms_keypoints(heat, threshold)
         if mask is not None and len(kp):
             inside = mask[np.minimum((kp[:, 1] * scale[1]).astype(int), mask.shape[0] - 1),

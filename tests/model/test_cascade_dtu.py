@@ -1,5 +1,6 @@
 """The default cascade on real photos (DTU scan 24, 16 posed views): poses, the per-query
-`top_k` / `stages` options and `min_score`, and its kept preparation: saved, loaded and
+`top_k` / `stages` options and `min_score`, the same poses with its steps run in turn
+as on its thread pool, and its kept preparation: saved, loaded and
 used without rebuilding, with the same poses."""
 
 from __future__ import annotations
@@ -66,6 +67,15 @@ def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     assert again.model is kept.model  # used, not rebuilt
     r = again.estimate(read_image(q.image_path), q.K)
     np.testing.assert_allclose(r.pose, results[0].pose, atol=1e-6)
+
+    # the steps run one after the other give the same poses as on the pool
+    serial = build_estimator("cascade", support, EstimatorOptions(
+        prepared=kept, extra={"parallel": 1}))
+    assert serial._pool is None and est._pool is not None
+    for q, want in zip(queries[:2], results[:2], strict=True):
+        r = serial.estimate(read_image(q.image_path), q.K)
+        np.testing.assert_array_equal(r.pose, want.pose)
+        assert [c.score for c in r.candidates] == [c.score for c in want.candidates]
 
     # below min_score the object is not found, and the candidates are still given
     strict = build_estimator("cascade", support, EstimatorOptions(
