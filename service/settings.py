@@ -62,7 +62,7 @@ class Settings(BaseSettings):
     estimator_options: str = Field(
         "{}", description="JSON object of the estimator's options (checked at start: "
                           "docs/configuration.md), e.g. for the cascade "
-                          '{"min_score": 0.3, "featuremetric_sizes": [320]}')
+                          '{"min_score": 0.5, "featuremetric_sizes": [320]}')
 
     # --- limits ---------------------------------------------------------------------------
     max_body_bytes: int = Field(256 * MiB, ge=1024, description="request body limit (413)")

@@ -200,6 +200,9 @@ def test_grey_outside_box_keeps_only_the_box():
     out = grey_outside_box(img, np.array([-5.0, -5.0, 3.0, 40.0]))
     np.testing.assert_array_equal(out[:, :3], img[:, :3])
     assert np.all(out[:, 3:] == 128)
+    # a box with a corner projected through the camera plane keeps nothing
+    for bad in (np.nan, np.inf):
+        assert np.all(grey_outside_box(img, np.array([2.0, 2.0, bad, 9.0])) == 128)
 
 
 @needs_lmo

@@ -145,7 +145,7 @@ class FeatureCascadeOptions(EstimatorParams):
                                  "with it (0: the best alone)")
     consensus_depth: float = Field(0.1, ge=0, le=1, description="largest relative depth "
                                    "difference of a candidate averaged with the best")
-    min_score: float = Field(0.3, ge=0, le=1, description="the best candidate's verification "
+    min_score: float = Field(0.4, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
     parallel: int = Field(2, ge=1, le=16, description="threads the independent steps of a "
@@ -155,7 +155,7 @@ class FeatureCascadeOptions(EstimatorParams):
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
 
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 log = logging.getLogger(__name__)
 
 
@@ -349,16 +349,15 @@ class FeatureCascadeEstimator(Estimator):
 
     def _crop_image(self, image: np.ndarray, warp, pose_n: np.ndarray | None) -> np.ndarray:
         """The crop; cut at a pose (a support view's, a candidate's), grey outside the
-        projected box of the model points widened by 10 % of its size, so the descriptors
-        read the object and a ring around it (a mask edge right at the box would pin the
-        alignment to the pose it was cut at)."""
+        projected box of the model points, so the descriptors read the object and what lies
+        inside its box, never the scene around it (docs/experiments.md: a ring of 10 % of
+        the box around it gained on LM-O's first 50 queries, whose supports share their
+        scene, and lost 18 points of ADD(S)-0.1d with that scene greyed)."""
         crop = warp.warp(image)
         if pose_n is None:
             return crop
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self._box_corners)
-        lo, hi = uv.min(0), uv.max(0)
-        pad = 0.1 * (hi - lo)
-        return grey_outside_box(crop, np.r_[lo - pad, hi + pad])
+        return grey_outside_box(crop, np.r_[uv.min(0), uv.max(0)])
 
     def _features(self, image: np.ndarray, warp, top_k: int, pose_n: np.ndarray | None = None,
                   maps: tuple | None = None):
@@ -441,7 +440,7 @@ class FeatureCascadeEstimator(Estimator):
             maps = None
             if len(feats) and len(self.model):
                 new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
-                                     px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
+                                  px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
                 if new is not None:
                     pose_n = new
             out.append(pose_n)
@@ -468,7 +467,7 @@ class FeatureCascadeEstimator(Estimator):
         if len(pts) < 6:
             return pose_n
         warp = self._crop_at(K, pose_n, size)
-        desc, _, _, scale = self.xfeat.dense(self._crop_image(image, warp, pose_n))
+        desc, _, _, scale = self._maps(image, K, pose_n, size)
         K_map = np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ warp.K
         descriptors = self.scaled.get(warp.size, self.model.point_descriptors)
         pose_c = align(desc, K_map, warp.pose_to_crop(pose_n), self.model.points[pts],

@@ -61,9 +61,12 @@ def grey_outside(image: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.
 
 def grey_outside_box(image: np.ndarray, box: np.ndarray, value: int = GREY) -> np.ndarray:
     """A copy of `image` with every pixel outside `box` [x0, y0, x1, y1] (pixels) set to
-    `value`."""
+    `value`; all of it when the box is not finite (a projection through the camera plane)."""
+    box = np.asarray(box, float)
+    out = np.full_like(image, value)
+    if not np.all(np.isfinite(box)):
+        return out
     x0, y0 = np.maximum(np.floor(box[:2]).astype(int), 0)
     x1, y1 = np.ceil(box[2:]).astype(int)
-    out = np.full_like(image, value)
     out[y0:max(y1, y0), x0:max(x1, x0)] = image[y0:max(y1, y0), x0:max(x1, x0)]
     return out
