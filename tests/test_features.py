@@ -114,6 +114,22 @@ def test_sparse_model_round_trip_and_pnp():
     assert abs(pose[2, 3] / pose_q[2, 3] - 1) < 2e-3
 
 
+def test_usac_pnp_at_a_low_inlier_ratio():
+    # 35 correct correspondences (1.5 px noise) among 265 scattered over the image: 12 %
+    # inliers, where 2,000 AP3P RANSAC iterations rarely draw three correct ones
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 3)) + [0, 0, 6]
+    pose_q = look_at_pose(np.array([0.5, -0.3, -6.0]), target=np.array([0.0, 0.0, 6.0]))
+    uv = project_points(K, pose_q, X)
+    uv[:265] = rng.uniform([0, 0], [320, 320], size=(265, 2))
+    uv[265:] += rng.normal(scale=1.5, size=(35, 2))
+    pose, inl = pnp(X, uv, K, px=6.0, iters=2000, min_inliers=8, usac=True)
+    assert pose is not None and set(range(265, 300)) <= set(inl.tolist())
+    assert np.degrees(rotation_angle(pose[:, :3], pose_q[:, :3])) < 1.0
+    again, _ = pnp(X, uv, K, px=6.0, iters=2000, min_inliers=8, usac=True)
+    np.testing.assert_array_equal(again, pose)  # seeded: the same pose on every call
+
+
 def test_match_to_model_restricted_to_points():
     X, desc, views = _scene(40, 4)
     model = build_sparse_model(views, view_pairs([v.pose for v in views], 3, 45))

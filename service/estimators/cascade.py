@@ -12,7 +12,8 @@ Query:
    heat-map peaks, the one the learned selector verifies first) and from
    `nearest-view`'s template detection (its refined best and its raw peaks).
 2. **Hypotheses**: for each proposal, a ray crop at the supports' scale, XFeat,
-   matching to the model's descriptors, RANSAC PnP.  Each hypothesis is a
+   matching to the model's descriptors, PnP by OpenCV's USAC (MAGSAC++ scoring, which
+   holds at the low inlier ratios that clutter leaves).  Each hypothesis is a
    candidate.
 3. **Verification**: a candidate's score is the share of the model points it
    should see (points observed by support views near its viewing direction)
@@ -389,7 +390,7 @@ class FeatureCascadeEstimator(Estimator):
             qi, pi = qi[near], pi[near]
         pose_c, _ = pnp(self.model.points[pi], feats.keypoints[qi], warp.K,
                         px=px or self.cfg.ransac_px, iters=iters or self.cfg.ransac_iters,
-                        min_inliers=self.cfg.min_inliers)
+                        min_inliers=self.cfg.min_inliers, usac=True)
         return None if pose_c is None else warp.pose_from_crop(pose_c)
 
     def _visible_points(self, pose_n: np.ndarray) -> np.ndarray:
@@ -506,7 +507,7 @@ class FeatureCascadeEstimator(Estimator):
 
     def _map(self, fn, items: list) -> list:
         """`fn` over `items` in order, on the pool when there is one.  Every step is
-        deterministic (OpenCV's RANSAC seeds itself per call), so the results do not depend
+        deterministic (OpenCV's USAC is seeded per call), so the results do not depend
         on which thread ran them."""
         return list(self._pool.map(fn, items)) if self._pool else [fn(x) for x in items]
 

@@ -291,17 +291,30 @@ def reprojection_errors(K: np.ndarray, pose: np.ndarray, X: np.ndarray,
     return err
 
 
+def _usac(px: float, iters: int) -> cv2.UsacParams:
+    """OpenCV's USAC with the MAGSAC++ score, seeded (the same result on every call)."""
+    p = cv2.UsacParams()
+    p.threshold, p.maxIterations, p.confidence = float(px), int(iters), 0.9999
+    p.score, p.randomGeneratorState, p.isParallel = cv2.SCORE_METHOD_MAGSAC, 0, False
+    return p
+
+
 def pnp(X: np.ndarray, uv: np.ndarray, K: np.ndarray, *, px: float, iters: int,
-        min_inliers: int) -> tuple[np.ndarray | None, np.ndarray]:
-    """RANSAC PnP (AP3P), Levenberg-Marquardt on the inliers, inliers re-collected under the
-    refined pose and, when enough, refined on once more.  Returns (pose or None, inlier
-    indices; RANSAC's when they were too few)."""
+        min_inliers: int, usac: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
+    """RANSAC PnP (AP3P; with `usac`, OpenCV's USAC with MAGSAC++ scoring),
+    Levenberg-Marquardt on the inliers, inliers re-collected under the refined pose and,
+    when enough, refined on once more.  Returns (pose or None, inlier indices; RANSAC's
+    when they were too few)."""
     if len(X) < max(min_inliers, 4):
         return None, np.zeros(0, int)
     X64, uv64 = X.astype(np.float64), uv.astype(np.float64)
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        X64, uv64, K, None, iterationsCount=iters, reprojectionError=px, confidence=0.9999,
-        flags=cv2.SOLVEPNP_AP3P)
+    if usac:
+        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X64, uv64, K, None,
+                                                    params=_usac(px, iters))
+    else:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X64, uv64, K, None, iterationsCount=iters, reprojectionError=px,
+            confidence=0.9999, flags=cv2.SOLVEPNP_AP3P)
     if inl is None:
         return None, np.zeros(0, int)
     inl = inl.ravel()
