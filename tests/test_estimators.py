@@ -212,16 +212,3 @@ def test_sift_pnp_returns_none_without_matches(syn_support):
     assert out.pose is None
     assert out.score < 0.3
 
-
-def test_valid_mask_equals_the_warp_of_an_all_white_image():
-    from service.estimators.nearest_view import valid_mask
-    from service.geometry import ray_crop
-
-    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
-    shape = (480, 640)
-    ones = np.full(shape, 255, np.uint8)
-    # inside, across the border, mostly off the image, and larger than the image
-    for uv, scale in (((320, 240), 1.0), ((40, 200), 1.0), ((-150, 500), 0.8),
-                      ((320, 240), 6.0), ((600, 30), 0.3)):
-        warp = ray_crop(K, uv, scale)
-        np.testing.assert_array_equal(valid_mask(warp, shape), warp.warp(ones))

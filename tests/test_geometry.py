@@ -573,3 +573,18 @@ def test_shift_grids_read_the_cube_where_the_moved_pose_shows_it():
     assert x.apply(shifts[12])[2, 3] < pose[2, 3]
     spread = lambda a: np.linalg.norm(a - a.mean(0), axis=1).mean()  # noqa: E731
     assert spread(near) == pytest.approx(spread(x.shift_query_grid[0]) * 2**0.3, rel=0.05)
+
+
+def test_crop_valid_equals_the_warp_of_an_all_white_image():
+    from service.geometry import ray_crop
+
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    shape = (480, 640)
+    ones = np.full(shape, 255, np.uint8)
+    # inside, across the border, mostly off the image, and larger than the image
+    for uv, scale in (((320, 240), 1.0), ((40, 200), 1.0), ((-150, 500), 0.8),
+                      ((320, 240), 6.0), ((600, 30), 0.3)):
+        warp = ray_crop(K, uv, scale)
+        np.testing.assert_array_equal(warp.valid(shape), warp.warp(ones))
+        np.testing.assert_array_equal(warp.rotated(0.4).valid(shape),
+                                      warp.rotated(0.4).warp(ones))

@@ -99,22 +99,6 @@ def hog_cells(gray: np.ndarray) -> np.ndarray:
     return np.minimum(cells, 0.5).astype(np.float32)
 
 
-def valid_mask(warp, shape) -> np.ndarray:
-    """(size, size) uint8: 255 where the crop samples the image, 0 off it, as
-    `warp.warp` of an all-255 image gives.  A crop whose corners all map at least one
-    pixel inside the image samples it everywhere (the image of the square is convex
-    when no corner lies behind the source camera) and needs no warp."""
-    n = warp.size
-    src = np.linalg.solve(warp.H, np.array([[0, n - 1, 0, n - 1], [0, 0, n - 1, n - 1],
-                                            [1, 1, 1, 1]], float))
-    h, w = shape[:2]
-    if np.all(src[2] > 0):
-        x, y = src[0] / src[2], src[1] / src[2]
-        if x.min() >= 0 and y.min() >= 0 and x.max() <= w - 2 and y.max() <= h - 2:
-            return np.full((n, n), 255, np.uint8)
-    return warp.warp(np.full((h, w), 255, np.uint8))
-
-
 def _disk_cells(radius_frac: float) -> np.ndarray:
     c = (np.arange(_NCELLS) + 0.5) / _NCELLS * 2.0 - 1.0
     yy, xx = np.meshgrid(c, c, indexing="ij")
@@ -197,10 +181,9 @@ class NearestViewEstimator(Estimator):
         # from the source image, so rotated crops have no artificial corners inside it).
         descs = []
         for view, warp in zip(support.views, self.warps, strict=True):
-            ones = np.full(view.image.shape[:2], 255, np.uint8)
             for a in self.angles:
                 w = warp.rotated(float(a))
-                descs.append(self._describe(w.warp(view.image), w.warp(ones)))
+                descs.append(self._describe(w.warp(view.image), w.valid(view.image.shape)))
         self.descs = np.stack(descs).astype(np.float32)  # (n_views * n_angles, D)
 
         # Detection templates: central HOG cells of the upright crops, FPS order.
@@ -320,7 +303,7 @@ class NearestViewEstimator(Estimator):
     def _similarities(self, image: np.ndarray, K: np.ndarray, centre, scale: float) -> np.ndarray:
         warp = ray_crop(K, centre, scale)
         crop = warp.warp(image)
-        valid = valid_mask(warp, image.shape)
+        valid = warp.valid(image.shape)
         # einsum, not `@`: a BLAS matvec this small is slow when BLAS threads oversubscribe.
         return np.einsum("ij,j->i", self.descs, self._describe(crop, valid).astype(np.float32))
 

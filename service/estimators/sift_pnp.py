@@ -293,8 +293,7 @@ class SiftPnPEstimator(Estimator):
             K_use = K
         else:
             crop = warp.warp(gray)
-            valid = warp.warp(np.full(gray.shape, 255, np.uint8))
-            valid = cv2.erode(valid, np.ones((5, 5), np.uint8))
+            valid = cv2.erode(warp.valid(gray.shape), np.ones((5, 5), np.uint8))
             kp, desc = self.sift.detectAndCompute(crop, valid)
             K_use = warp.K
         quv = np.array([k.pt for k in kp], float).reshape(-1, 2)

@@ -59,6 +59,21 @@ class CropWarp:
             borderValue=border_value,
         )
 
+    def valid(self, source_shape: tuple[int, ...]) -> np.ndarray:
+        """(size, size) uint8: 255 where the crop samples the source image, 0 off it, as
+        `warp` of an all-255 image gives.  A crop whose corners all map at least one pixel
+        inside the image samples it everywhere (the image of the square is convex when no
+        corner lies behind the source camera) and needs no warp."""
+        n = self.size
+        src = np.linalg.solve(self.H, np.array([[0, n - 1, 0, n - 1], [0, 0, n - 1, n - 1],
+                                                [1, 1, 1, 1]], float))
+        h, w = source_shape[:2]
+        if np.all(src[2] > 0):
+            x, y = src[0] / src[2], src[1] / src[2]
+            if x.min() >= 0 and y.min() >= 0 and x.max() <= w - 2 and y.max() <= h - 2:
+                return np.full((n, n), 255, np.uint8)
+        return self.warp(np.full((h, w), 255, np.uint8))
+
     def rotated(self, angle: float) -> CropWarp:
         """The same crop turned in-plane by `angle` (radians; clockwise on screen for > 0)."""
         Rz = rot_z(angle)
@@ -69,8 +84,7 @@ class CropWarp:
 def crop_disk_mask(warp: CropWarp, source_shape: tuple[int, ...], radius: float) -> np.ndarray:
     """uint8 mask (255 = keep) of the crop pixels within `radius` of its centre that come from
     inside the source image, at least about 2 px from its border (5 x 5 erosion)."""
-    valid = cv2.erode(warp.warp(np.full(source_shape[:2], 255, np.uint8)),
-                      np.ones((5, 5), np.uint8))
+    valid = cv2.erode(warp.valid(source_shape), np.ones((5, 5), np.uint8))
     mask = np.zeros_like(valid)
     cv2.circle(mask, (warp.size // 2, warp.size // 2), int(radius), 255, -1)
     return mask & valid
