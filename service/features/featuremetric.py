@@ -3,8 +3,11 @@
 `align` moves a camera pose so that the dense map's descriptors at the projected
 3D points agree with the points' own descriptors: Levenberg-Marquardt on the
 descriptor differences, a Cauchy loss per residual (iteratively reweighted),
-the analytic Jacobian, and 6x6 normal equations, so a step costs a few
-multiply-adds per point and channel.
+the analytic Jacobian, and 6x6 normal equations.  The Jacobian of a point's C
+residuals factors into the map's (C, 2) image gradient times the (2, 6)
+derivative of its projection, so the normal equations are summed per point
+from the weighted 2x2 products of the gradients: a step costs a few
+multiply-adds per point and channel and never forms the (N C, 6) Jacobian.
 
 The pose moves by a rotation about the camera centre, an image-plane shift in
 units of the starting distance and a log change of the depth: the three
@@ -28,7 +31,7 @@ def _moved(pose: np.ndarray, x: np.ndarray, z: float) -> np.ndarray:
 def _cauchy(r2: np.ndarray, s2: float) -> tuple[float, np.ndarray]:
     """Cauchy cost s² log(1 + r²/s²) summed, and the IRLS weights 1 / (1 + r²/s²)."""
     q = r2 / s2
-    return float(s2 * np.log1p(q).sum()), 1.0 / (1.0 + q)
+    return float(s2 * np.log1p(q).sum(dtype=np.float64)), 1.0 / (1.0 + q)
 
 
 def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray,
@@ -40,7 +43,7 @@ def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray
     rejected and the damping raised."""
     pose = np.asarray(pose, float)
     X = np.asarray(points, float)
-    D = np.asarray(descriptors, np.float64)
+    D = np.asarray(descriptors, dense.dtype)
     if len(X) < 6:
         return pose
     z = float(pose[2, 3])
@@ -54,7 +57,8 @@ def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray
         r = val - D
         return p, P, r, grad
 
-    def jacobian(x, p, P, grad):
+    def projection_jacobian(x, p, P):
+        """(N, 2, 6) derivatives of the points' projections by the six pose parameters."""
         inv_z = 1.0 / P[:, 2]
         duv = np.zeros((len(P), 2, 3))
         duv[:, 0, 0], duv[:, 1, 1] = f[0] * inv_z, f[1] * inv_z
@@ -63,17 +67,19 @@ def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray
         dP = np.zeros((len(P), 3, 6))
         dP[:, :, :3] = -skew(P - p[:, 3])
         dP[:, 0, 3], dP[:, 1, 4], dP[:, 2, 5] = z, z, z * np.exp(x[5])
-        return grad @ (duv @ dP)  # (N, C, 6)
+        return duv @ dP
 
     x = np.zeros(6)
     p, P, r, grad = evaluate(x)
     cost, w = _cauchy(r * r, s2)
     lam, evals = damping, 1
     while evals < iters:
-        J = jacobian(x, p, P, grad).reshape(-1, 6)
-        wr = (w * r).ravel()
-        H = J.T @ (J * w.reshape(-1, 1))
-        g = J.T @ wr
+        A = projection_jacobian(x, p, P)  # (N, 2, 6)
+        wg = grad * w[..., None]  # (N, C, 2)
+        M = wg.transpose(0, 2, 1) @ grad  # (N, 2, 2): sum over channels of w g g^T
+        v = np.einsum("nci,nc->ni", wg, r)  # (N, 2): sum over channels of w r g
+        H = np.einsum("nia,nib->ab", A, M @ A)
+        g = np.einsum("nia,ni->a", A, v)
         step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
         x_new = x + step
         p_new, P_new, r_new, grad_new = evaluate(x_new)

@@ -77,13 +77,18 @@ def sample_map(dense: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def sample_map_grad(dense: np.ndarray, uv: np.ndarray):
     """Bilinear samples (N, C) of the map at `uv` (not renormalised; zeros outside) and their
-    derivatives (N, C, 2) with respect to u and v (resized-image pixels)."""
+    derivatives (N, C, 2) with respect to u and v (resized-image pixels), in the map's dtype
+    (float32 for XFeat's)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
     (f00, f01, f10, f11), ax, ay, inside = _bilinear(dense, uv)
-    val = (1 - ay) * ((1 - ax) * f00 + ax * f01) + ay * ((1 - ax) * f10 + ax * f11)
-    du = ((1 - ay) * (f01 - f00) + ay * (f11 - f10)) / STRIDE
-    dv = ((1 - ax) * (f10 - f00) + ax * (f11 - f01)) / STRIDE
-    grad = np.stack([du, dv], -1)
+    ax, ay = ax.astype(dense.dtype), ay.astype(dense.dtype)
+    top_d, bottom_d = f01 - f00, f11 - f10  # along u on the top and bottom rows
+    top = f00 + ax * top_d
+    rows = f10 + ax * bottom_d - top  # along v
+    val = top + ay * rows
+    grad = np.empty(val.shape + (2,), val.dtype)
+    grad[..., 0] = (top_d + ay * (bottom_d - top_d)) / STRIDE
+    grad[..., 1] = rows / STRIDE
     val[~inside], grad[~inside] = 0.0, 0.0
     return val, grad
 

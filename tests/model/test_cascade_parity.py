@@ -1,5 +1,6 @@
 """Export path and orchestration: ONNX stages equal torch, and the NumPy cascade runs the same
-on both back ends (a freshly initialised model, so this checks the plumbing, not accuracy)."""
+on both back ends (a freshly initialised model, `conftest.exported_model`, so this checks the
+plumbing, not accuracy)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_export.export import export, stage_specs  # noqa: E402
-from model_export.nets import Cas6D  # noqa: E402
+from model_export.export import stage_specs  # noqa: E402
 from model_export.runners_torch import TorchRunners  # noqa: E402
 from service import geometry as g  # noqa: E402
 from service.cascade import CascadePipeline, PreparedSupport, prepare_support  # noqa: E402
@@ -22,23 +22,8 @@ SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 LMO = SHARED / "data" / "lmo"
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    torch.manual_seed(0)
-    model = Cas6D().eval()
-    # Non-trivial GroupNorm affine parameters so a wrong layout in export would show.
-    for mod in model.modules():
-        if isinstance(mod, torch.nn.GroupNorm):
-            with torch.no_grad():
-                mod.weight.uniform_(0.5, 1.5)
-                mod.bias.uniform_(-0.2, 0.2)
-    out = tmp_path_factory.mktemp("models")
-    export(model, out, provenance={"data": "random init (test)"})
-    return model, out
-
-
-def test_manifest_is_checked(exported, tmp_path):
-    _, out = exported
+def test_manifest_is_checked(exported_model, tmp_path):
+    _, out = exported_model
     m = load_manifest(out)
     assert m.refiner_sizes == (8, 16, 32)
     bad = tmp_path / "bad"
@@ -48,8 +33,8 @@ def test_manifest_is_checked(exported, tmp_path):
         load_manifest(bad)
 
 
-def test_each_stage_matches_torch(exported):
-    model, out = exported
+def test_each_stage_matches_torch(exported_model):
+    model, out = exported_model
     runners = OnnxRunners(load_manifest(out))
     torch.manual_seed(1)
     for name, (module, args, _, _, _) in stage_specs(model).items():
@@ -65,11 +50,11 @@ def test_each_stage_matches_torch(exported):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not LMO.exists(), reason="needs ../shared/data/lmo")
-def test_pipeline_onnx_equals_torch_on_real_images(exported, tmp_path):
+def test_pipeline_onnx_equals_torch_on_real_images(exported_model, tmp_path):
     from service.datasets import bop
     from service.support import read_image
 
-    model, out = exported
+    model, out = exported_model
     task = bop.prepare_task(LMO, 2, 1, 16, limit=3)
     onnx_r, torch_r = OnnxRunners(load_manifest(out)), TorchRunners(model)
     prep_o = prepare_support(task.support, onnx_r)

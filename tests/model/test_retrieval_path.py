@@ -80,22 +80,18 @@ def test_selector_training_reads_the_retrieval_maps():
 
 
 @pytest.mark.skipif(not LMO.exists(), reason="needs ../shared/data/lmo")
-def test_exported_retrieval_maps_reach_the_selector(tmp_path):
+def test_exported_retrieval_maps_reach_the_selector(exported_model, tmp_path):
     """ONNX features give s8 as a fourth output equal to torch's; the prepared support keeps
     the s8 of every rotated view (and through a save and load); the pipeline's selector
     compares the query crop's s8 with them, the detector's kernels stay f8."""
-    from model_export.export import export
     from model_export.runners_torch import TorchRunners
     from service.cascade import CascadePipeline, PreparedSupport, prepare_support
     from service.cascade.manifest import load_manifest
     from service.cascade.onnx_runners import OnnxRunners
     from service.datasets import bop
 
-    model = _retrieval_model(4).eval()
-    with torch.no_grad():
-        model.features.ret.lat8.bias.add_(0.3)
-    export(model, tmp_path, provenance={"data": "random init (test)"})
-    onnx_r, torch_r = OnnxRunners(load_manifest(tmp_path)), TorchRunners(model)
+    model, out = exported_model  # the retrieval path on, and moved away from f8
+    onnx_r, torch_r = OnnxRunners(load_manifest(out)), TorchRunners(model)
     task = bop.prepare_task(LMO, 2, 1, 16, limit=1)
     prep = prepare_support(task.support, onnx_r)
     assert prep.rot_s8.shape == prep.rot_f8.shape
