@@ -9,8 +9,9 @@ the object (points inside the extent box only, so the scene around it is left ou
 Query:
 
 1. **Proposals**: object centres and sizes from the learned detector (its
-   heat-map peaks, the one the learned selector verifies first) and from
-   `nearest-view`'s template detection (its refined best and its raw peaks).
+   strongest heat-map peak) and from `nearest-view`'s template detection (its
+   refined best and its raw peak); the learned detector runs beside the template
+   detector, and each proposal's hypothesis starts as soon as it is known.
 2. **Hypotheses**: for each proposal, a ray crop at the supports' scale, XFeat,
    matching to the model's descriptors, PnP by OpenCV's USAC (MAGSAC++ scoring, which
    holds at the low inlier ratios that clutter leaves).  Each hypothesis is a
@@ -30,10 +31,12 @@ Query:
    to one 8-px descriptor cell, then to half of one.
    The featuremetric stages pin the depth down far better than sparse matches.
    A refined pose is kept only when its verification score is not lower.
-5. **Best of K** by the verification score, averaged with the candidates that
-   converged to the same solution (within `consensus_deg` and `consensus_depth`);
-   below `min_score` the object counts as not found (the candidates are still
-   returned).
+5. **Best of K** by the verification share read in the last featuremetric stage's
+   finer map (stride 4 px of the 320-px crop; it tells a right pose from a near one
+   better than the 320-px crop's share), averaged with the candidates that converged
+   to the same solution (within `consensus_deg` and `consensus_depth`); below
+   `min_score` of the chosen candidate's verification score the object counts as not
+   found (the candidates are still returned).
 
 A query's `prior_pose` (one or more poses) replaces steps 1-2: the given poses are the
 hypotheses.
@@ -124,9 +127,10 @@ class FeatureCascadeOptions(EstimatorParams):
     min_inliers: int = Field(8, ge=4, description="PnP inliers a pose needs")
     proposals: int = Field(1, ge=0, le=16, description="raw template peaks tried besides the "
                                                         "refined detection")
-    learned_peaks: int = Field(3, ge=0, le=16, description="learned detector peaks its "
-                               "selector verifies; the first is a proposal (0: the learned "
-                               "detector is off)")
+    learned_peaks: int = Field(1, ge=0, le=16, description="learned detector peaks; with "
+                               "more than one, the one its selector verifies first is the "
+                               "proposal (1: the strongest peak; 0: the learned detector is "
+                               "off)")
     stage_radii: tuple[float, ...] = Field((24.0,), description="per PnP stage, "
                                            "how far (crop px) a keypoint may lie from a model "
                                            "point's projection to match it")
@@ -149,9 +153,10 @@ class FeatureCascadeOptions(EstimatorParams):
     min_score: float = Field(0.4, ge=0, le=1, description="the best candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
-    parallel: int = Field(2, ge=1, le=16, description="threads the independent steps of a "
-                          "query run on (the two detectors, the hypotheses, the K "
-                          "refinements); 1: one after the other")
+    parallel: int = Field(2, ge=1, le=16, description="pool threads the independent steps "
+                          "of a query (the learned detector beside the template detector, "
+                          "the hypotheses, the K refinements) run on beside the query's own "
+                          "thread; 1: one after the other")
     threads: int | None = Field(None, ge=1, le=256, description="onnxruntime threads")
     spinning: bool = Field(False, description="let onnxruntime's idle threads spin")
 
@@ -232,7 +237,11 @@ class FeatureCascadeEstimator(Estimator):
         if not (isinstance(kept, FeaturePrepared) and kept.build == self._build_settings()):
             kept = None
         self.xfeat = XFeat(threads=self.cfg.threads, spinning=self.cfg.spinning)
-        self.detector = NearestViewEstimator(support, EstimatorOptions(top_k=1))
+        # The template detector's local search verifies its two best detections: after the
+        # search the best is the first in 93 % of LM-O's first-50 queries and the second in
+        # 7 % (docs/experiments.md), and the search is most of that detector's time.
+        self.detector = NearestViewEstimator(support, EstimatorOptions(
+            top_k=1, extra={"n_candidates": max(2, self.cfg.proposals)}))
         self.learned = None
         if self.cfg.learned_peaks > 0:
             self.learned = OnnxCascadeEstimator(support, EstimatorOptions(
@@ -416,11 +425,13 @@ class FeatureCascadeEstimator(Estimator):
 
     def point_cosines(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
                       pts: np.ndarray, size: int | None = None,
-                      maps: tuple | None = None) -> np.ndarray:
+                      maps: tuple | None = None, warp=None) -> np.ndarray:
         """(len(pts),) cosines between the model points' descriptors (those read at `size`
         for a size with its own, `scaled`) and XFeat's dense map of a `size`-px crop cut at
-        the pose, at the points' projections."""
-        warp = self._crop_at(K, pose_n, size)
+        the pose, at the points' projections; `maps` and `warp`: the maps of a crop already
+        cut (at this pose, or the crop `warp` when given)."""
+        if warp is None:
+            warp = self._crop_at(K, pose_n, size)
         desc, _, _, scale = maps if maps is not None else self._maps(image, K, pose_n, size)
         uv = project_points(warp.K, warp.pose_to_crop(pose_n), self.model.points[pts])
         own = self.scaled.get(warp.size, self.model.point_descriptors)
@@ -433,7 +444,13 @@ class FeatureCascadeEstimator(Estimator):
         within the stage's radius of their point's projection and solves PnP with a quarter
         of it; a featuremetric stage aligns the dense descriptors (`featuremetric`).
         `maps`: XFeat's maps of the `crop_size` crop cut at `pose_n` (its verification's)."""
-        out = []
+        return self._refine(image, K, pose_n, maps)[0]
+
+    def _refine(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+                maps: tuple | None = None) -> tuple[list[np.ndarray], tuple | None]:
+        """`refine`'s poses, and (crop, XFeat maps) of its last featuremetric stage (None
+        without one)."""
+        out, last = [], None
         radii, sizes = self._stages()
         for r in radii:
             warp = self._crop_at(K, pose_n)
@@ -446,9 +463,9 @@ class FeatureCascadeEstimator(Estimator):
                     pose_n = new
             out.append(pose_n)
         for size in sizes:
-            pose_n = self.featuremetric(image, K, pose_n, size)
+            pose_n, *last = self._featuremetric(image, K, pose_n, size)
             out.append(pose_n)
-        return out
+        return out, (tuple(last) if last else None)
 
     def _stages(self) -> tuple[tuple[float, ...], tuple[int, ...]]:
         """The PnP stages' radii and the featuremetric stages' crop sizes to run: the first
@@ -464,52 +481,79 @@ class FeatureCascadeEstimator(Estimator):
                       size: int | None = None) -> np.ndarray:
         """The pose that best aligns the visible model points' descriptors with the query's
         dense XFeat map, in a crop cut at the pose (`features.featuremetric.align`)."""
+        return self._featuremetric(image, K, pose_n, size)[0]
+
+    def _featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
+                       size: int | None = None) -> tuple:
+        """(`featuremetric`'s pose, the crop, its XFeat maps); the pose alone when too few
+        model points are visible."""
         pts = self._visible_points(pose_n)
         if len(pts) < 6:
-            return pose_n
+            return (pose_n,)
         warp = self._crop_at(K, pose_n, size)
-        desc, _, _, scale = self._maps(image, K, pose_n, size)
+        maps = self._maps(image, K, pose_n, size)
+        desc, _, _, scale = maps
         K_map = np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ warp.K
         descriptors = self.scaled.get(warp.size, self.model.point_descriptors)
         pose_c = align(desc, K_map, warp.pose_to_crop(pose_n), self.model.points[pts],
                        descriptors[pts],
                        iters=self.cfg.featuremetric_iters,
                        loss_scale=self.cfg.featuremetric_scale)
-        return warp.pose_from_crop(pose_c)
+        return warp.pose_from_crop(pose_c), warp, maps
 
-    def _proposals(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
-        """(centre px, sphere diameter px) of the object: the learned detector's peak its
-        selector verifies first, the template detector's refined best and its raw peaks.
-        The two detectors run side by side (`parallel`)."""
-        learned = None
-        if self.learned is not None:
-            learned = (self._pool.submit(self._learned_proposal, image, K) if self._pool
-                       else self._learned_proposal(image, K))
+    def _template_proposals(self, image: np.ndarray,
+                            K: np.ndarray) -> list[tuple[np.ndarray, float]]:
+        """(centre px, sphere diameter px) of the object from the template detector: its
+        refined best and its raw peaks."""
         cands = self.detector.candidates(image, K)
         found = self.detector.locate(image, K, cands=cands)
         out = []
-        if learned is not None:
-            out += learned.result() if self._pool else learned
         if found is not None:
             out.append((found[1], found[2] * CROP_FILL * CROP_SIZE))
         for _, centre, scale in cands[: self.cfg.proposals]:
             out.append((centre, scale * CROP_FILL * CROP_SIZE))
         return out
 
-    def _learned_proposal(self, image: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray,
-                                                                               float]]:
+    def _learned_hypotheses(self, image: np.ndarray, K: np.ndarray) -> list:
+        """The hypothesis from the learned detector's peak its selector verifies first
+        (nothing when no peak is found)."""
         pipe, prep = self.learned.pipeline, self.learned.prepared
         dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
         if not dets:
             return []
-        best, _ = pipe.verify(prep, image, K, dets)
-        return [(best.center, best.scale * CROP_FILL * pipe.cfg.crop_size)]
+        best = dets[0] if len(dets) == 1 else pipe.verify(prep, image, K, dets)[0]
+        return [self._hypothesis(image, K, (best.center,
+                                            best.scale * CROP_FILL * pipe.cfg.crop_size))]
 
     def _map(self, fn, items: list) -> list:
-        """`fn` over `items` in order, on the pool when there is one.  Every step is
-        deterministic (OpenCV's USAC is seeded per call), so the results do not depend
-        on which thread ran them."""
-        return list(self._pool.map(fn, items)) if self._pool else [fn(x) for x in items]
+        """`fn` over `items` in order: with a pool, the first item in the calling thread
+        while the pool runs the others, so no thread waits idle on the pool.  Every step is
+        deterministic (OpenCV's USAC is seeded per call), so the results do not depend on
+        which thread ran them."""
+        if self._pool is None or len(items) < 2:
+            return [fn(x) for x in items]
+        rest = [self._pool.submit(fn, x) for x in items[1:]]
+        return [fn(items[0])] + [f.result() for f in rest]
+
+    def _proposed_hypotheses(self, image: np.ndarray, K: np.ndarray,
+                             timing: dict[str, float]) -> list[tuple]:
+        """The hypotheses from both detectors' proposals (`timing`: detect, the template
+        detector's ms, and hypotheses, the rest).  With a pool the learned detector and its
+        hypothesis run beside the template detector, whose proposals' hypotheses start as
+        soon as it is done."""
+        t = time.perf_counter()
+        learned = None
+        if self.learned is not None and self._pool is not None:
+            learned = self._pool.submit(self._learned_hypotheses, image, K)
+        props = self._template_proposals(image, K)
+        timing["detect"] = (time.perf_counter() - t) * 1000.0
+        t = time.perf_counter()
+        hyps = self._map(lambda p: self._hypothesis(image, K, p), props)
+        if self.learned is not None:
+            hyps = (learned.result() if learned is not None
+                    else self._learned_hypotheses(image, K)) + hyps
+        timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
+        return [h for h in hyps if h is not None]
 
     def _hypothesis(self, image: np.ndarray, K: np.ndarray,
                     proposal: tuple[np.ndarray, float]) -> tuple[float, np.ndarray, tuple] | None:
@@ -529,38 +573,40 @@ class FeatureCascadeEstimator(Estimator):
         return self.verify(image, K, pose_n, maps), pose_n, maps
 
     def _refined(self, image: np.ndarray, K: np.ndarray,
-                 hyp: tuple[float, np.ndarray, tuple | None]) -> tuple[float, list[np.ndarray]]:
-        """(score, [hypothesis pose, pose after each stage]) of one hypothesis; the stages'
-        poses are the hypothesis' when the refined pose verifies worse."""
+                 hyp: tuple[float, np.ndarray, tuple | None]
+                 ) -> tuple[float, float, list[np.ndarray]]:
+        """(rank, score, [hypothesis pose, pose after each stage]) of one hypothesis; the
+        stages' poses are the hypothesis' when the refined pose verifies worse.  The rank
+        is the verification share in the last featuremetric stage's finer map, read at the
+        kept pose (the score without that stage)."""
         score0, pose0, maps = hyp
-        stages = self.refine(image, K, pose0, maps)
+        stages, last = self._refine(image, K, pose0, maps)
         if not stages:  # stages = 0: the hypothesis as it is
-            return score0, [pose0]
+            return score0, score0, [pose0]
         score = self.verify(image, K, stages[-1])
-        if score < score0:
-            return score0, [pose0] * (len(stages) + 1)
-        return score, [pose0, *stages]
+        poses = [pose0] * (len(stages) + 1) if score < score0 else [pose0, *stages]
+        score = max(score, score0)
+        rank = score
+        if last is not None and poses[-1][2, 3] > 0:
+            pts = self._visible_points(poses[-1])
+            if len(pts):
+                warp, fm_maps = last
+                cos = self.point_cosines(image, K, poses[-1], pts, maps=fm_maps, warp=warp)
+                rank = float(np.mean(cos > self.cfg.verify_cos))
+        return rank, score, poses
 
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
         K = np.asarray(K, float)
         image = np.asarray(image)
         timing: dict[str, float] = {}
-        hyps = []
-        t = time.perf_counter()
         prior = self.options.prior_pose
         if prior is not None:  # the caller's poses replace the proposals
-            props = []
-            for p in np.asarray(prior, float).reshape(-1, 3, 4):
-                pose_n = self.frame.normalise_pose(p)
-                hyps.append(self._verified(image, K, pose_n))
+            t = time.perf_counter()
+            hyps = [self._verified(image, K, self.frame.normalise_pose(p))
+                    for p in np.asarray(prior, float).reshape(-1, 3, 4)]
+            timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
         else:
-            props = self._proposals(image, K)
-        timing["detect"] = (time.perf_counter() - t) * 1000.0
-
-        t = time.perf_counter()
-        hyps += [h for h in self._map(lambda p: self._hypothesis(image, K, p), props)
-                 if h is not None]
-        timing["hypotheses"] = (time.perf_counter() - t) * 1000.0
+            hyps = self._proposed_hypotheses(image, K, timing)
         if not hyps:
             timing["total"] = sum(timing.values())
             return PoseEstimate(None, 0.0, timing_ms=timing)
@@ -569,12 +615,12 @@ class FeatureCascadeEstimator(Estimator):
         hyps.sort(key=lambda h: -h[0])
         cands = self._map(lambda h: self._refined(image, K, h), hyps[: self.options.top_k])
         cands.sort(key=lambda c: -c[0])
-        score = cands[0][0]
-        stages = consensus([c[1] for c in cands], self.cfg.consensus_deg,
+        score = cands[0][1]
+        stages = consensus([c[2] for c in cands], self.cfg.consensus_deg,
                            self.cfg.consensus_depth)
         timing["refine"] = (time.perf_counter() - t) * 1000.0
         timing["total"] = sum(timing.values())
-        candidates = [Candidate(self.frame.denormalise_pose(c[1][-1]), c[0]) for c in cands]
+        candidates = [Candidate(self.frame.denormalise_pose(c[2][-1]), c[1]) for c in cands]
         if score < self.cfg.min_score:  # the candidates are kept for the caller to inspect
             return PoseEstimate(None, score, candidates=candidates, timing_ms=timing)
         pose_n = stages[-1]
