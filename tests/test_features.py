@@ -204,3 +204,31 @@ def test_consensus_averages_only_the_candidates_that_agree_with_the_best():
     np.testing.assert_allclose(out[1][2, 3], 102.0)
     assert consensus([best, far], 15.0, 0.1) == [best[0], best[1]]
     assert consensus([best, near], 0.0, 0.1)[1] is best[1]  # 0°: the best alone
+
+
+def test_parallel_steps_keep_their_order_and_the_calling_thread_works():
+    """`_map` returns results in the items' order, runs the first item on the query's own
+    thread and the others on the pool (so a step of three items keeps two pool threads
+    and the caller busy); without a pool everything runs in the caller."""
+    import threading
+    import time
+    import types
+
+    from service.estimators.cascade import FeatureCascadeEstimator, _pool
+
+    ran: dict[int, int] = {}
+
+    def square(x: int) -> int:
+        ran[x] = threading.get_ident()
+        time.sleep(0.02)
+        return x * x
+
+    me = threading.get_ident()
+    pooled = types.SimpleNamespace(_pool=_pool(2))
+    assert FeatureCascadeEstimator._map(pooled, square, [1, 2, 3, 4]) == [1, 4, 9, 16]
+    assert ran[1] == me and all(ran[x] != me for x in (2, 3, 4))
+    ran.clear()
+    serial = types.SimpleNamespace(_pool=_pool(1))
+    assert serial._pool is None
+    assert FeatureCascadeEstimator._map(serial, square, [3, 5]) == [9, 25]
+    assert set(ran.values()) == {me}

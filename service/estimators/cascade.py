@@ -515,8 +515,8 @@ class FeatureCascadeEstimator(Estimator):
         return out
 
     def _learned_hypotheses(self, image: np.ndarray, K: np.ndarray) -> list:
-        """The hypothesis from the learned detector's peak its selector verifies first
-        (nothing when no peak is found)."""
+        """The hypothesis from the learned detector's strongest peak, or with several
+        (`learned_peaks`) the one its selector verifies first; nothing without a peak."""
         pipe, prep = self.learned.pipeline, self.learned.prepared
         dets = pipe.detect(prep, image, peaks=self.cfg.learned_peaks)
         if not dets:
