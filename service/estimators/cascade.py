@@ -71,6 +71,7 @@ from ..features.xfeat import MANIFEST_NAME, MODELS, XFeat, sample_map
 from ..geometry import (
     CROP_FILL,
     CROP_SIZE,
+    CropWarp,
     camera_center,
     camera_centers,
     crop_disk_mask,
@@ -411,21 +412,22 @@ class FeatureCascadeEstimator(Estimator):
         return np.unique(self.model.point_of[np.isin(self.model.view_of, near)])
 
     def verify(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
-               maps: tuple | None = None) -> float:
+               maps: tuple | None = None, warp: CropWarp | None = None) -> float:
         """Share of the model points the pose should see whose dense descriptor, in a crop
-        cut at the pose (`maps`: its XFeat maps when already computed), agrees with theirs
-        (cosine above `verify_cos`)."""
+        cut at the pose (`maps`: its XFeat maps when already computed; with `warp`, the
+        maps of that crop instead), agrees with theirs (cosine above `verify_cos`)."""
         if pose_n[2, 3] <= 0 or len(self.model) == 0:
             return 0.0
         pts = self._visible_points(pose_n)
         if len(pts) == 0:
             return 0.0
-        cos = self.point_cosines(image, K, pose_n, pts, maps=maps)
+        cos = self.point_cosines(image, K, pose_n, pts, maps=maps, warp=warp)
         return float(np.mean(cos > self.cfg.verify_cos))
 
     def point_cosines(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
                       pts: np.ndarray, size: int | None = None,
-                      maps: tuple | None = None, warp=None) -> np.ndarray:
+                      maps: tuple | None = None,
+                      warp: CropWarp | None = None) -> np.ndarray:
         """(len(pts),) cosines between the model points' descriptors (those read at `size`
         for a size with its own, `scaled`) and XFeat's dense map of a `size`-px crop cut at
         the pose, at the points' projections; `maps` and `warp`: the maps of a crop already
@@ -463,9 +465,9 @@ class FeatureCascadeEstimator(Estimator):
                     pose_n = new
             out.append(pose_n)
         for size in sizes:
-            pose_n, *last = self._featuremetric(image, K, pose_n, size)
+            pose_n, last = self._featuremetric(image, K, pose_n, size)
             out.append(pose_n)
-        return out, (tuple(last) if last else None)
+        return out, last
 
     def _stages(self) -> tuple[tuple[float, ...], tuple[int, ...]]:
         """The PnP stages' radii and the featuremetric stages' crop sizes to run: the first
@@ -484,12 +486,12 @@ class FeatureCascadeEstimator(Estimator):
         return self._featuremetric(image, K, pose_n, size)[0]
 
     def _featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
-                       size: int | None = None) -> tuple:
-        """(`featuremetric`'s pose, the crop, its XFeat maps); the pose alone when too few
-        model points are visible."""
+                       size: int | None = None) -> tuple[np.ndarray, tuple | None]:
+        """(`featuremetric`'s pose, (the crop, its XFeat maps)); the pose as it was and None
+        when too few model points are visible."""
         pts = self._visible_points(pose_n)
         if len(pts) < 6:
-            return (pose_n,)
+            return pose_n, None
         warp = self._crop_at(K, pose_n, size)
         maps = self._maps(image, K, pose_n, size)
         desc, _, _, scale = maps
@@ -499,7 +501,7 @@ class FeatureCascadeEstimator(Estimator):
                        descriptors[pts],
                        iters=self.cfg.featuremetric_iters,
                        loss_scale=self.cfg.featuremetric_scale)
-        return warp.pose_from_crop(pose_c), warp, maps
+        return warp.pose_from_crop(pose_c), (warp, maps)
 
     def _template_proposals(self, image: np.ndarray,
                             K: np.ndarray) -> list[tuple[np.ndarray, float]]:
@@ -586,14 +588,10 @@ class FeatureCascadeEstimator(Estimator):
         score = self.verify(image, K, stages[-1])
         poses = [pose0] * (len(stages) + 1) if score < score0 else [pose0, *stages]
         score = max(score, score0)
-        rank = score
-        if last is not None and poses[-1][2, 3] > 0:
-            pts = self._visible_points(poses[-1])
-            if len(pts):
-                warp, fm_maps = last
-                cos = self.point_cosines(image, K, poses[-1], pts, maps=fm_maps, warp=warp)
-                rank = float(np.mean(cos > self.cfg.verify_cos))
-        return rank, score, poses
+        if last is None:
+            return score, score, poses
+        warp, fm_maps = last
+        return self.verify(image, K, poses[-1], fm_maps, warp), score, poses
 
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
         K = np.asarray(K, float)
