@@ -15,10 +15,10 @@ queries, 32 shots, run with `min_score=0` so every pose is kept), split into cor
   the query's intrinsics);
 - `dtu`: DTU scan 24 photos (resized to 640x480 with their intrinsics scaled).
 
-For every threshold (steps of 0.05) the table gives the share of correct poses kept and of
-negatives refused; the chosen default is the highest one that keeps `--keep` of the correct
-poses.  Only LM-O's ground truth is read (to paint the box and to label positives);
-nothing is trained.
+For every threshold (0 to 0.95 in steps of 0.05) the table gives the share of correct
+poses kept and of negatives refused; the chosen default is the highest one that keeps
+`--keep` of the correct poses.  Only LM-O's ground truth is read (to paint the box and to
+label positives); nothing is trained.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 
 from service.datasets import bop, dtu
 from service.estimators import EstimatorOptions, build_estimator
-from service.evaluate import bop_queries
+from service.evaluate import _option, bop_queries
 from service.geometry import project_points
 from service.support import read_image
 
@@ -67,7 +67,8 @@ def negatives(n: int, seed: int):
         yield "dtu", cv2.resize(img, (640, 480), interpolation=cv2.INTER_AREA), K
 
 
-def run(positives: Path, estimator: str, shots: int, n_neg: int, seed: int) -> dict:
+def run(positives: Path, estimator: str, shots: int, n_neg: int, seed: int,
+        options: dict | None = None) -> dict:
     recs = [json.loads(line) for line in positives.read_text().splitlines() if line.strip()]
     scores: dict[str, list[float]] = {"correct": [], "wrong": [], "masked": [],
                                       "background": [], "dtu": []}
@@ -78,7 +79,7 @@ def run(positives: Path, estimator: str, shots: int, n_neg: int, seed: int) -> d
         task = bop.prepare_task(SHARED / "data" / "lmo", 2, obj, shots, limit=n_neg)
         queries, _ = bop_queries(task)
         est = build_estimator(estimator, task.support, EstimatorOptions(
-            extra={"min_score": 0.0}))
+            extra={**(options or {}), "min_score": 0.0}))
         corners = task.support.frame.corners
         for q in queries:
             img = masked(read_image(q.image_path), q.K, q.pose_gt, corners)
@@ -90,7 +91,7 @@ def run(positives: Path, estimator: str, shots: int, n_neg: int, seed: int) -> d
 
 
 def table(scores: dict[str, list[float]], keep: float) -> tuple[str, float]:
-    ts = np.round(np.arange(0.0, 0.61, 0.05), 2)
+    ts = np.round(np.arange(0.0, 0.96, 0.05), 2)
     lines = ["| threshold | correct kept % | wrong refused % | masked refused % | "
              "background refused % | DTU refused % |", "|---|---|---|---|---|---|"]
     for t in ts:
@@ -112,9 +113,12 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=float, default=0.95,
                     help="share of the correct poses the chosen threshold keeps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--option", type=_option, action="append", default=[],
+                    help="KEY=VALUE estimator option, as for the evaluation run (repeatable)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    scores = run(args.positives, args.estimator, args.shots, args.negatives, args.seed)
+    scores = run(args.positives, args.estimator, args.shots, args.negatives, args.seed,
+                 dict(args.option))
     text, chosen = table(scores, args.keep)
     print(text)
     print(f"\nthreshold keeping {args.keep:.0%} of the correct poses: {chosen:.2f}")

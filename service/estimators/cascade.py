@@ -4,7 +4,10 @@ Prepare (per object): every support view is cut as a look-at crop of the object
 sphere (`crop_size` px, the sphere spanning `fill` of it), XFeat finds keypoints
 inside the sphere, and `features.sparse_model` matches nearby views under their
 known epipolar geometry and triangulates the tracks into a sparse model of
-the object (points inside the extent box only, so the scene around it is left out).
+the object (points inside the extent box only, so the scene around it is left out);
+`features.point_refinement` then moves each point, and re-reads its descriptor, so that
+the dense maps of the support views looking at it agree (triangulated keypoints sit
+outside the surface on average, which the featuremetric stages would read as depth).
 
 Query:
 
@@ -45,6 +48,7 @@ hypotheses.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import logging
@@ -58,6 +62,7 @@ from pydantic import Field
 
 from ..cascade.prepare import PreparedSupport
 from ..features.featuremetric import align
+from ..features.point_refinement import DenseView, refine_points
 from ..features.sparse_model import (
     SparseModel,
     ViewFeatures,
@@ -119,6 +124,13 @@ class FeatureCascadeOptions(EstimatorParams):
                               "the extent box widened by this share of its size (< 0: "
                               "inside the sphere only)")
     min_views: int = Field(2, ge=2, le=64, description="observations a model point needs")
+    point_rounds: int = Field(3, ge=0, le=10, description="featuremetric adjustments of the "
+                              "model points over the support views' dense maps, the "
+                              "descriptors re-read between two (0: the points as "
+                              "triangulated)")
+    point_cone_deg: float = Field(50.0, gt=0, le=180, description="support views a point is "
+                                  "adjusted over: those within this angle of its observing "
+                                  "views' mean direction")
     query_ratio: float = Field(0.95, gt=0, le=1, description="ratio test of query matches")
     ransac_px: float = Field(6.0, gt=0, description="PnP RANSAC threshold, crop px")
     ransac_iters: int = Field(2000, ge=10, le=100_000, description="PnP RANSAC iterations")
@@ -138,7 +150,7 @@ class FeatureCascadeOptions(EstimatorParams):
     verify_views_deg: float = Field(35.0, gt=0, le=180, description="model points verified: "
                                     "those seen by support views this close to the pose's "
                                     "viewing direction")
-    verify_cos: float = Field(0.7, gt=-1, lt=1, description="descriptor cosine a verified "
+    verify_cos: float = Field(0.8, gt=-1, lt=1, description="descriptor cosine a verified "
                                                              "point must reach")
     featuremetric_iters: int = Field(30, ge=0, le=500, description="function evaluations of "
                                      "the featuremetric alignment after the stages (0: off)")
@@ -151,7 +163,7 @@ class FeatureCascadeOptions(EstimatorParams):
                                  "with it (0: the best alone)")
     consensus_depth: float = Field(0.1, ge=0, le=1, description="largest relative depth "
                                    "difference of a candidate averaged with the best")
-    min_score: float = Field(0.4, ge=0, le=1, description="the chosen candidate's verification "
+    min_score: float = Field(0.2, ge=0, le=1, description="the chosen candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
     parallel: int = Field(2, ge=1, le=16, description="pool threads the independent steps "
@@ -271,7 +283,8 @@ class FeatureCascadeEstimator(Estimator):
 
     _BUILD_FIELDS = ("crop_size", "fill", "support_keypoints", "threshold", "neighbours",
                      "min_pair_deg", "max_pair_deg", "ratio", "epipolar_px", "reproj_px",
-                     "box_margin", "min_views", "featuremetric_sizes")
+                     "box_margin", "min_views", "point_rounds", "point_cone_deg",
+                     "featuremetric_sizes")
 
     def _build_settings(self) -> str:
         """The options the sparse model depends on, as kept with it."""
@@ -280,13 +293,16 @@ class FeatureCascadeEstimator(Estimator):
 
     def _build_model(self, poses_n: list[np.ndarray]) -> SparseModel:
         t0 = time.perf_counter()
-        views = []
+        views, dense = [], []
         n = len(poses_n)
         for i, (view, pose_n) in enumerate(zip(self.support.views, poses_n, strict=True)):
             warp = self._crop_at(view.K, pose_n)
-            feats = self._features(view.image, warp, self.cfg.support_keypoints, pose_n)
-            views.append(ViewFeatures(warp.K, warp.pose_to_crop(pose_n), feats.keypoints,
-                                      feats.descriptors))
+            maps = self.xfeat.dense(self._crop_image(view.image, warp, pose_n))
+            feats = self._features(view.image, warp, self.cfg.support_keypoints, maps=maps)
+            pose_c = warp.pose_to_crop(pose_n)
+            views.append(ViewFeatures(warp.K, pose_c, feats.keypoints, feats.descriptors))
+            dense.append(DenseView(maps[0], np.diag([1.0 / maps[3][0], 1.0 / maps[3][1], 1.0])
+                                   @ warp.K, pose_c))
             if (i + 1) % 8 == 0 or i + 1 == n:
                 log.info("object %s: features of %d / %d support views (%.1f s)",
                          self.support.id, i + 1, n, time.perf_counter() - t0)
@@ -298,7 +314,29 @@ class FeatureCascadeEstimator(Estimator):
             min_views=self.cfg.min_views, box=self._box())
         log.info("object %s: %d model points from %d view pairs (%.1f s)", self.support.id,
                  len(model), len(pairs), time.perf_counter() - t0)
+        if self.cfg.point_rounds and len(model):
+            model = self._adjusted(model, dense, poses_n)
+            log.info("object %s: model points adjusted over the support views (%.1f s)",
+                     self.support.id, time.perf_counter() - t0)
         return model
+
+    def _adjusted(self, model: SparseModel, dense: list[DenseView],
+                  poses_n: list[np.ndarray]) -> SparseModel:
+        """The model with its points and their descriptors refined over the support views'
+        dense maps (`features.point_refinement`)."""
+        dirs = camera_centers(poses_n)
+        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        point_dirs = np.zeros((len(model), 3))
+        np.add.at(point_dirs, model.point_of, dirs[model.view_of])
+        point_dirs /= np.linalg.norm(point_dirs, axis=1, keepdims=True) + 1e-12
+        points, descriptors = refine_points(model.points, model.point_descriptors, dense,
+                                            point_dirs, dirs, cone_deg=self.cfg.point_cone_deg,
+                                            rounds=self.cfg.point_rounds)
+        box = self._box()
+        if box is not None:  # a point moved out of the box keeps its triangulated place
+            out = np.any((points < box[0]) | (points > box[1]), axis=1)
+            points[out], descriptors[out] = model.points[out], model.point_descriptors[out]
+        return dataclasses.replace(model, points=points, point_descriptors=descriptors)
 
     def _scaled_descriptors(self, poses_n: list[np.ndarray], size: int) -> np.ndarray:
         """(P, D) each model point's descriptor as a `size`-px crop sees it: the dense maps

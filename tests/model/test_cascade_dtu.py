@@ -34,7 +34,8 @@ def dtu_case():
 def test_poses_on_dtu_and_the_kept_preparation(dtu_case):
     support, queries, target = dtu_case
     est = build_estimator("cascade", support)
-    assert len(est.model) > 200  # triangulated points inside the extent box
+    assert len(est.model) > 200  # triangulated points inside the extent box, and adjusted
+    # points that would leave it keep their triangulated place
     box = est._box()
     assert np.all(est.model.points >= box[0]) and np.all(est.model.points <= box[1])
 
