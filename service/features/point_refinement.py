@@ -40,10 +40,7 @@ def point_views(point_dirs: np.ndarray, view_dirs: np.ndarray, cone_deg: float) 
 
 def _normal_equations(X: np.ndarray, D: np.ndarray, views: list[DenseView],
                       see: np.ndarray, s2: float):
-    """Per point: Cauchy cost, (3, 3) Gauss-Newton matrix and gradient over its views.  A
-    view's C residuals of a point factor into the map's (C, 2) gradient times the (2, 3)
-    derivative of the projection, so each view adds the 2 x 2 product of the weighted
-    gradients, turned by that derivative (as in `featuremetric.align`)."""
+    """Per point: Cauchy cost, (3, 3) Gauss-Newton matrix and gradient over its views."""
     P = len(X)
     cost, H, g = np.zeros(P), np.zeros((P, 3, 3)), np.zeros((P, 3))
     for v, view in enumerate(views):
@@ -54,18 +51,16 @@ def _normal_equations(X: np.ndarray, D: np.ndarray, views: list[DenseView],
         val, grad = sample_map_grad(view.dense, project(view.K, Pc))
         r = val - D[idx]
         r2 = (r * r).sum(1)
-        w = (1.0 / (1.0 + r2 / s2)).astype(grad.dtype)
+        w = 1.0 / (1.0 + r2 / s2)
         z = Pc[:, 2]
         duv = np.zeros((len(idx), 2, 3))
         duv[:, 0, 0], duv[:, 1, 1] = view.K[0, 0] / z, view.K[1, 1] / z
         duv[:, 0, 2] = -view.K[0, 0] * Pc[:, 0] / z ** 2
         duv[:, 1, 2] = -view.K[1, 1] * Pc[:, 1] / z ** 2
-        A = duv @ view.pose[:, :3]  # (n, 2, 3): projection by the point's coordinates
-        wg = grad * w[:, None, None]  # (n, C, 2)
-        M = wg.transpose(0, 2, 1) @ grad  # (n, 2, 2)
-        u = np.einsum("nci,nc->ni", wg, r)  # (n, 2)
-        H[idx] += A.transpose(0, 2, 1) @ M @ A
-        g[idx] += np.einsum("nia,ni->na", A, u)
+        J = grad @ (duv @ view.pose[:, :3])  # (n, C, 3)
+        wJ = J * w[:, None, None]
+        H[idx] += np.einsum("nca,ncb->nab", wJ, J)
+        g[idx] += np.einsum("nca,nc->na", wJ, r)
         cost[idx] += s2 * np.log1p(r2 / s2)
     return cost, H, g
 
