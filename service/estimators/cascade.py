@@ -204,6 +204,12 @@ def consensus(stage_lists: list[list[np.ndarray]], max_deg: float,
     return [mean_pose([s[i] for s in agree]) for i in range(len(stage_lists[0]))]
 
 
+def _map_K(K: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """A crop camera's intrinsics in the pixels XFeat's maps are sampled at (the crop resized
+    by `scale`, input pixels per resized pixel)."""
+    return np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ K
+
+
 @dataclass
 class FeaturePrepared:
     """What the feature cascade keeps per object: the sparse model, its points' descriptors
@@ -270,12 +276,12 @@ class FeatureCascadeEstimator(Estimator):
             [[x, y, z] for x in (box[0][0], box[1][0]) for y in (box[0][1], box[1][1])
              for z in (box[0][2], box[1][2])])
         poses_n = support.normalised_poses()
+        dirs = camera_centers(poses_n)
+        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         self.model: SparseModel = kept.model if kept is not None else self._build_model(poses_n)
         self.scaled = kept.scaled if kept is not None else {
             size: self._scaled_descriptors(poses_n, size)
             for size in self.cfg.featuremetric_sizes if size != self.cfg.crop_size}
-        dirs = camera_centers(poses_n)
-        self.view_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         self.prepared = FeaturePrepared(self.model, self.scaled, None if self.learned is None
                                         else self.learned.prepared, self._build_settings())
         self._pool = _pool(self.cfg.parallel)
@@ -301,8 +307,7 @@ class FeatureCascadeEstimator(Estimator):
             feats = self._features(view.image, warp, self.cfg.support_keypoints, maps=maps)
             pose_c = warp.pose_to_crop(pose_n)
             views.append(ViewFeatures(warp.K, pose_c, feats.keypoints, feats.descriptors))
-            dense.append(DenseView(maps[0], np.diag([1.0 / maps[3][0], 1.0 / maps[3][1], 1.0])
-                                   @ warp.K, pose_c))
+            dense.append(DenseView(maps[0], _map_K(warp.K, maps[3]), pose_c))
             if (i + 1) % 8 == 0 or i + 1 == n:
                 log.info("object %s: features of %d / %d support views (%.1f s)",
                          self.support.id, i + 1, n, time.perf_counter() - t0)
@@ -315,22 +320,20 @@ class FeatureCascadeEstimator(Estimator):
         log.info("object %s: %d model points from %d view pairs (%.1f s)", self.support.id,
                  len(model), len(pairs), time.perf_counter() - t0)
         if self.cfg.point_rounds and len(model):
-            model = self._adjusted(model, dense, poses_n)
+            model = self._adjusted(model, dense)
             log.info("object %s: model points adjusted over the support views (%.1f s)",
                      self.support.id, time.perf_counter() - t0)
         return model
 
-    def _adjusted(self, model: SparseModel, dense: list[DenseView],
-                  poses_n: list[np.ndarray]) -> SparseModel:
+    def _adjusted(self, model: SparseModel, dense: list[DenseView]) -> SparseModel:
         """The model with its points and their descriptors refined over the support views'
         dense maps (`features.point_refinement`)."""
-        dirs = camera_centers(poses_n)
-        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
         point_dirs = np.zeros((len(model), 3))
-        np.add.at(point_dirs, model.point_of, dirs[model.view_of])
+        np.add.at(point_dirs, model.point_of, self.view_dirs[model.view_of])
         point_dirs /= np.linalg.norm(point_dirs, axis=1, keepdims=True) + 1e-12
         points, descriptors = refine_points(model.points, model.point_descriptors, dense,
-                                            point_dirs, dirs, cone_deg=self.cfg.point_cone_deg,
+                                            point_dirs, self.view_dirs,
+                                            cone_deg=self.cfg.point_cone_deg,
                                             rounds=self.cfg.point_rounds)
         box = self._box()
         if box is not None:  # a point moved out of the box keeps its triangulated place
@@ -533,7 +536,7 @@ class FeatureCascadeEstimator(Estimator):
         warp = self._crop_at(K, pose_n, size)
         maps = self._maps(image, K, pose_n, size)
         desc, _, _, scale = maps
-        K_map = np.diag([1.0 / scale[0], 1.0 / scale[1], 1.0]) @ warp.K
+        K_map = _map_K(warp.K, scale)
         descriptors = self.scaled.get(warp.size, self.model.point_descriptors)
         pose_c = align(desc, K_map, warp.pose_to_crop(pose_n), self.model.points[pts],
                        descriptors[pts],
