@@ -164,6 +164,21 @@ def test_nearest_view_new_viewpoint(nearest):
     assert _depth_rel(out.pose, pose) < 0.25  # measured 15 %
 
 
+def test_nearest_view_poses_one_per_view_best_first(nearest, syn_support):
+    """`poses` (the cascade's template hypotheses): distinct support views in order of
+    similarity, the first being `estimate`'s answer, each in the normalised frame."""
+    view = syn_support.views[5]
+    found = nearest.locate(view.image, view.K)
+    poses = nearest.poses(view.K, found, 4)
+    views = [v for _, _, v in poses]
+    sims = [s for _, s, _ in poses]
+    assert len(set(views)) == 4 and views[0] == 5
+    assert sims == sorted(sims, reverse=True)
+    out = nearest.estimate(view.image, view.K)
+    np.testing.assert_allclose(syn_support.frame.denormalise_pose(poses[0][0]), out.pose)
+    assert [c.view_index for c in out.candidates] == views[: len(out.candidates)]
+
+
 # -- sift-pnp on real LM-O --------------------------------------------------------------------
 
 # Object 5 (can), 32-shot support (design §7 split): well-visible frames where sift-pnp

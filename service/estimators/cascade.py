@@ -17,14 +17,17 @@ Query:
    detector, and each proposal's hypothesis starts as soon as it is known.
 2. **Hypotheses**: for each proposal, a ray crop at the supports' scale, XFeat,
    matching to the model's descriptors, PnP by OpenCV's USAC (MAGSAC++ scoring, which
-   holds at the low inlier ratios that clutter leaves).  Each hypothesis is a
-   candidate.
+   holds at the low inlier ratios that clutter leaves); and `nearest-view`'s pose at its
+   refined detection (its most similar support view, turned and scaled to the detection),
+   which holds where the sparse matches do not (few model points, weak texture).  Each
+   hypothesis is a candidate.
 3. **Verification**: a candidate's score is the share of the model points it
    should see (points observed by support views near its viewing direction)
    whose dense XFeat descriptor in a crop cut at the candidate's pose agrees
    with the point's descriptor.  Only the object's projected points are read,
    never the photo around them.
-4. **Cascade** (the best `top_k` candidates, three stages coarse to fine): a PnP
+4. **Cascade** (the best `top_k` candidates, those verified at least `refine_share` of the
+   best one's score, three stages coarse to fine): a PnP
    stage re-cuts the crop at the current pose and matches keypoints only to model
    points projecting within `stage_radii` (24 crop px) of where that pose puts
    them; then two featuremetric stages (`features.featuremetric`) move the pose
@@ -140,10 +143,15 @@ class FeatureCascadeOptions(EstimatorParams):
     min_inliers: int = Field(8, ge=4, description="PnP inliers a pose needs")
     proposals: int = Field(1, ge=0, le=16, description="raw template peaks tried besides the "
                                                         "refined detection")
+    template_poses: int = Field(1, ge=0, le=16, description="`nearest-view`'s poses at its "
+                                "refined detection (its most similar support views) taken "
+                                "as hypotheses beside the PnP ones")
     learned_peaks: int = Field(1, ge=0, le=16, description="learned detector peaks; with "
                                "more than one, the one its selector verifies first is the "
                                "proposal (1: the strongest peak; 0: the learned detector is "
                                "off)")
+    refine_share: float = Field(0.5, ge=0, le=1, description="hypotheses verified below this "
+                                "share of the best one's score are not refined")
     stage_radii: tuple[float, ...] = Field((24.0,), description="per PnP stage, "
                                            "how far (crop px) a keypoint may lie from a model "
                                            "point's projection to match it")
@@ -497,16 +505,20 @@ class FeatureCascadeEstimator(Estimator):
         radii, sizes = self._stages()
         for r in radii:
             warp = self._crop_at(K, pose_n)
+            if maps is None:
+                maps = self._maps(image, K, pose_n)
             feats = self._features(image, warp, self.cfg.query_keypoints, pose_n, maps)
-            maps = None
             if len(feats) and len(self.model):
                 new = self._solve(feats, warp, self._visible_points(pose_n), pose_n, r,
                                   px=max(r / 4.0, 1.5), iters=self.cfg.stage_ransac_iters)
-                if new is not None:
-                    pose_n = new
+                if new is not None and new[2, 3] > 0:  # its maps serve the next stage
+                    pose_n, maps = new, self._maps(image, K, new)
             out.append(pose_n)
         for size in sizes:
-            pose_n, last = self._featuremetric(image, K, pose_n, size)
+            pose_n, last = self._featuremetric(
+                image, K, pose_n, size,
+                maps if (size or self.cfg.crop_size) == self.cfg.crop_size else None)
+            maps = None
             out.append(pose_n)
         return out, last
 
@@ -527,14 +539,17 @@ class FeatureCascadeEstimator(Estimator):
         return self._featuremetric(image, K, pose_n, size)[0]
 
     def _featuremetric(self, image: np.ndarray, K: np.ndarray, pose_n: np.ndarray,
-                       size: int | None = None) -> tuple[np.ndarray, tuple | None]:
+                       size: int | None = None,
+                       maps: tuple | None = None) -> tuple[np.ndarray, tuple | None]:
         """(`featuremetric`'s pose, (the crop, its XFeat maps)); the pose as it was and None
-        when too few model points are visible."""
+        when too few model points are visible.  `maps`: XFeat's maps of the `size`-px crop
+        cut at the pose, when already computed."""
         pts = self._visible_points(pose_n)
         if len(pts) < 6:
             return pose_n, None
         warp = self._crop_at(K, pose_n, size)
-        maps = self._maps(image, K, pose_n, size)
+        if maps is None:
+            maps = self._maps(image, K, pose_n, size)
         desc, _, _, scale = maps
         K_map = _map_K(warp.K, scale)
         descriptors = self.scaled.get(warp.size, self.model.point_descriptors)
@@ -544,18 +559,20 @@ class FeatureCascadeEstimator(Estimator):
                        loss_scale=self.cfg.featuremetric_scale)
         return warp.pose_from_crop(pose_c), (warp, maps)
 
-    def _template_proposals(self, image: np.ndarray,
-                            K: np.ndarray) -> list[tuple[np.ndarray, float]]:
-        """(centre px, sphere diameter px) of the object from the template detector: its
-        refined best and its raw peaks."""
+    def _template_proposals(self, image: np.ndarray, K: np.ndarray
+                            ) -> tuple[list[tuple[np.ndarray, float]], list[np.ndarray]]:
+        """The template detector's proposals, (centre px, sphere diameter px) of its refined
+        best and its raw peaks, and its poses at the refined best (`template_poses`)."""
         cands = self.detector.candidates(image, K)
         found = self.detector.locate(image, K, cands=cands)
-        out = []
+        out, poses = [], []
         if found is not None:
             out.append((found[1], found[2] * CROP_FILL * CROP_SIZE))
+            if self.cfg.template_poses:
+                poses = [p for p, _, _ in self.detector.poses(K, found, self.cfg.template_poses)]
         for _, centre, scale in cands[: self.cfg.proposals]:
             out.append((centre, scale * CROP_FILL * CROP_SIZE))
-        return out
+        return out, poses
 
     def _learned_hypotheses(self, image: np.ndarray, K: np.ndarray) -> list:
         """The hypothesis from the learned detector's strongest peak, or with several
@@ -588,10 +605,11 @@ class FeatureCascadeEstimator(Estimator):
         learned = None
         if self.learned is not None and self._pool is not None:
             learned = self._pool.submit(self._learned_hypotheses, image, K)
-        props = self._template_proposals(image, K)
+        props, poses = self._template_proposals(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
         t = time.perf_counter()
-        hyps = self._map(lambda p: self._hypothesis(image, K, p), props)
+        hyps = self._map(lambda p: self._hypothesis(image, K, p) if isinstance(p, tuple)
+                         else self._verified(image, K, p), props + poses)
         if self.learned is not None:
             hyps = (learned.result() if learned is not None
                     else self._learned_hypotheses(image, K)) + hyps
@@ -652,7 +670,10 @@ class FeatureCascadeEstimator(Estimator):
 
         t = time.perf_counter()
         hyps.sort(key=lambda h: -h[0])
-        cands = self._map(lambda h: self._refined(image, K, h), hyps[: self.options.top_k])
+        # a hypothesis far below the best one verifies seldom wins after refinement
+        top = [h for h in hyps[: self.options.top_k]
+               if h[0] >= self.cfg.refine_share * hyps[0][0]]
+        cands = self._map(lambda h: self._refined(image, K, h), top)
         cands.sort(key=lambda c: -c[0])
         score = cands[0][1]
         stages = consensus([c[2] for c in cands], self.cfg.consensus_deg,

@@ -360,32 +360,35 @@ class NearestViewEstimator(Estimator):
         timing["select"] = (time.perf_counter() - t) * 1000.0
         return sims, centre, scale
 
+    def poses(self, K: np.ndarray, found: tuple, n: int) -> list[tuple[np.ndarray, float, int]]:
+        """[(pose in the normalised frame, similarity, support view)] of the `n` most similar
+        support views (one in-plane angle each, the best) at a detection `locate` returned."""
+        sims, centre, scale = found
+        out: list[tuple[np.ndarray, float, int]] = []
+        seen: set[int] = set()
+        for idx in np.argsort(-sims):
+            view, ai = divmod(int(idx), len(self.angles))
+            if view in seen:
+                continue
+            seen.add(view)
+            out.append((initial_pose(K, centre, scale, self.poses_crop[view], self.Ks_crop[view],
+                                     float(self.angles[ai])), float(sims[idx]), view))
+            if len(out) >= n:
+                break
+        return out
+
     def estimate(self, image: np.ndarray, K: np.ndarray) -> PoseEstimate:
         K = np.asarray(K, float)
         timing: dict[str, float] = {}
         found = self.locate(image, K, timing)
         if found is None:
             return PoseEstimate(None, 0.0, timing_ms=timing)
-        sims, centre, scale = found
 
         t = time.perf_counter()
-        n_ang = len(self.angles)
-        order = np.argsort(-sims)
-        candidates: list[Candidate] = []
-        seen: set[int] = set()
-        for idx in order:
-            view, ai = divmod(int(idx), n_ang)
-            if view in seen:
-                continue
-            seen.add(view)
-            pose_n = initial_pose(K, centre, scale, self.poses_crop[view], self.Ks_crop[view],
-                                  float(self.angles[ai]))
-            if len(candidates) == 0:
-                box = projected_box(K, pose_n, self.corners)
-            candidates.append(Candidate(self.support.frame.denormalise_pose(pose_n),
-                                        float(sims[idx]), view))
-            if len(candidates) >= max(1, self.options.top_k):
-                break
+        poses = self.poses(K, found, max(1, self.options.top_k))
+        box = projected_box(K, poses[0][0], self.corners)
+        candidates = [Candidate(self.support.frame.denormalise_pose(pose_n), sim, view)
+                      for pose_n, sim, view in poses]
         timing["pose"] = (time.perf_counter() - t) * 1000.0
         timing["total"] = sum(timing.values())
         score = float(np.clip(candidates[0].score, 0.0, 1.0))

@@ -115,7 +115,7 @@ def test_pose_accuracy(answers, lmo_ape, estimator_name, record_property):
         rot = np.degrees(rotation_angle(P[:, :3], a.pose[:, :3]))
         trans = float(np.linalg.norm(P[:, 3] - a.pose[:, 3])) / lmo_ape.diameter
         rows.append((a.image_id, round(float(rot), 1), round(trans, 2)))
-        ok += rot < ROT_DEG and trans < TRANS_DIAMETERS
+        ok += bool(rot < ROT_DEG and trans < TRANS_DIAMETERS)
     rate = ok / len(answers)
     record_property("pose_accuracy", {"estimator": estimator_name, "success": rate, "rows": rows})
     print(f"{estimator_name}: {ok}/{len(answers)} within {ROT_DEG} deg / {TRANS_DIAMETERS} d:",

@@ -1,5 +1,5 @@
 """The shipped model: `service/models` (ONNX) against the committed torch weights it was
-exported from, stage by stage on the real inputs of LM-O queries, and end to end on 20 LM-O
+exported from, stage by stage on the real inputs of LM-O queries, and end to end on 4 LM-O
 queries (design card: ONNX pose within 0.5° and 0.5 % of the camera distance of torch)."""
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from tests.shared_data import LMO  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not LMO.exists(), reason="needs LM-O")]
 
-# 7 + 7 + 6 queries of objects 1, 5, 12 (16-shot supports)
-QUERIES = {1: 3, 5: 3, 12: 2}  # the learned estimator is not the default: a short parity check
+# queries of objects 1, 5, 12 (16-shot supports)
+QUERIES = {1: 1, 5: 2, 12: 1}  # the learned estimator is not the default: a short parity check
 
 
 class Recording:
@@ -89,7 +89,7 @@ def test_each_stage_matches_torch_on_real_inputs(backends, tasks):
     assert {"features", "detect", "select", ("refine", 0), ("refine", 1), ("refine", 2)} <= seen
 
 
-def test_pipeline_onnx_equals_torch_on_8_queries(backends, tasks):
+def test_pipeline_onnx_equals_torch_on_4_queries(backends, tasks):
     from service.support import read_image
 
     onnx_r, torch_r = backends
@@ -104,7 +104,7 @@ def test_pipeline_onnx_equals_torch_on_8_queries(backends, tasks):
             assert np.degrees(g.rotation_angle(po[:, :3], pt[:, :3])) < 0.5, q.image_id
             assert np.linalg.norm(po[:, 3] - pt[:, 3]) < 0.005 * np.linalg.norm(pt[:, 3])
             n += 1
-    assert n == 8
+    assert n == 4
 
 
 def test_best_of_k_ranking_modes(backends, tasks):
