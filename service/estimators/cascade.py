@@ -608,8 +608,9 @@ class FeatureCascadeEstimator(Estimator):
         props, poses = self._template_proposals(image, K)
         timing["detect"] = (time.perf_counter() - t) * 1000.0
         t = time.perf_counter()
-        hyps = self._map(lambda p: self._hypothesis(image, K, p) if isinstance(p, tuple)
-                         else self._verified(image, K, p), props + poses)
+        steps = ([functools.partial(self._hypothesis, image, K, p) for p in props]
+                 + [functools.partial(self._verified, image, K, p) for p in poses])
+        hyps = self._map(lambda step: step(), steps)
         if self.learned is not None:
             hyps = (learned.result() if learned is not None
                     else self._learned_hypotheses(image, K)) + hyps
