@@ -515,9 +515,8 @@ class FeatureCascadeEstimator(Estimator):
                     pose_n, maps = new, self._maps(image, K, new)
             out.append(pose_n)
         for size in sizes:
-            pose_n, last = self._featuremetric(
-                image, K, pose_n, size,
-                maps if (size or self.cfg.crop_size) == self.cfg.crop_size else None)
+            pose_n, last = self._featuremetric(image, K, pose_n, size,
+                                               maps if size == self.cfg.crop_size else None)
             maps = None
             out.append(pose_n)
         return out, last
