@@ -198,6 +198,7 @@ class NearestViewEstimator(Estimator):
             t = cells[lo:lo + _TMPL_CELLS, lo:lo + _TMPL_CELLS]
             t = t - t.mean()
             self.templates.append((t / (np.linalg.norm(t) + 1e-6)).astype(np.float32))
+        self._template_matrix = np.stack([t.ravel() for t in self.templates], axis=1)
 
         self.build_ms = (time.perf_counter() - t0) * 1000.0
 
@@ -266,10 +267,12 @@ class NearestViewEstimator(Estimator):
             wsum = cv2.matchTemplate(cells.sum(-1), ones, cv2.TM_CCORR)
             wsq = cv2.matchTemplate((cells ** 2).sum(-1), ones, cv2.TM_CCORR)
             wnorm = np.sqrt(np.maximum(wsq - wsum ** 2 / (T * T * _BINS), 1e-6))
-            score = None
-            for t in self.templates:
-                m = cv2.matchTemplate(cells, t, cv2.TM_CCORR) / wnorm
-                score = m if score is None else np.maximum(score, m)
+            # every window against every template in one product: (windows, T*T*9) x
+            # (T*T*9, templates), the best template per window
+            win = np.lib.stride_tricks.sliding_window_view(cells, (T, T, _BINS))[:, :, 0]
+            nh, nw = win.shape[:2]
+            corr = win.reshape(nh * nw, -1) @ self._template_matrix
+            score = corr.max(1).reshape(nh, nw) / wnorm
             if self.params.color_weight > 0:
                 # Centre-surround colour evidence, windows centred like the template window
                 # at (y, x) (cells y..y+5): inner 4x4 cells, outer 8x8 cells.
