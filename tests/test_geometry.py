@@ -116,6 +116,20 @@ def test_projection_hand_computed():
     np.testing.assert_allclose(g.camera_center(pose), [0, 0, -10])
 
 
+def test_projection_jacobian_hand_computed_and_by_differences():
+    K = np.array([[100.0, 0, 50], [0, 120, 40], [0, 0, 1]])
+    P = np.array([[1.0, 2.0, 10.0], [-0.5, 0.3, 4.0]])
+    J = g.projection_jacobian(K, P)
+    # (x, y, z) = (1, 2, 10): fx / z = 10, fy / z = 12, -fx x / z² = -1, -fy y / z² = -2.4
+    np.testing.assert_allclose(J[0], [[10.0, 0.0, -1.0], [0.0, 12.0, -2.4]])
+    h = 1e-6
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = h
+        numeric = (g.project(K, P + d) - g.project(K, P - d)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, a], numeric, rtol=1e-6, atol=1e-6)
+
+
 @given(quats, quats, st.tuples(finite, finite, finite))
 def test_compose_invert(q1, q2, t):
     a = g.make_pose(g.quat_to_matrix(np.array(q1)), np.array(t) * 5)

@@ -171,7 +171,7 @@ class FeatureCascadeOptions(EstimatorParams):
                                  "with it (0: the best alone)")
     consensus_depth: float = Field(0.1, ge=0, le=1, description="largest relative depth "
                                    "difference of a candidate averaged with the best")
-    min_score: float = Field(0.2, ge=0, le=1, description="the chosen candidate's verification "
+    min_score: float = Field(0.25, ge=0, le=1, description="the chosen candidate's verification "
                              "score below which the object counts as not found "
                              "(docs/model.md, confidence)")
     parallel: int = Field(2, ge=1, le=16, description="pool threads the independent steps "

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import axis_angle_to_matrix, make_pose, project, skew
+from ..geometry import axis_angle_to_matrix, make_pose, project, projection_jacobian, skew
 from .xfeat import sample_map_grad
 
 
@@ -47,7 +47,6 @@ def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray
     if len(X) < 6:
         return pose
     z = float(pose[2, 3])
-    f = np.array([K[0, 0], K[1, 1]])
     s2 = loss_scale ** 2
 
     def evaluate(x):
@@ -57,24 +56,19 @@ def align(dense: np.ndarray, K: np.ndarray, pose: np.ndarray, points: np.ndarray
         r = val - D
         return p, P, r, grad
 
-    def projection_jacobian(x, p, P):
+    def pose_jacobian(x, p, P):
         """(N, 2, 6) derivatives of the points' projections by the six pose parameters."""
-        inv_z = 1.0 / P[:, 2]
-        duv = np.zeros((len(P), 2, 3))
-        duv[:, 0, 0], duv[:, 1, 1] = f[0] * inv_z, f[1] * inv_z
-        duv[:, 0, 2] = -f[0] * P[:, 0] * inv_z ** 2
-        duv[:, 1, 2] = -f[1] * P[:, 1] * inv_z ** 2
         dP = np.zeros((len(P), 3, 6))
         dP[:, :, :3] = -skew(P - p[:, 3])
         dP[:, 0, 3], dP[:, 1, 4], dP[:, 2, 5] = z, z, z * np.exp(x[5])
-        return duv @ dP
+        return projection_jacobian(K, P) @ dP
 
     x = np.zeros(6)
     p, P, r, grad = evaluate(x)
     cost, w = _cauchy(r * r, s2)
     lam, evals = damping, 1
     while evals < iters:
-        A = projection_jacobian(x, p, P)  # (N, 2, 6)
+        A = pose_jacobian(x, p, P)  # (N, 2, 6)
         wg = grad * w[..., None]  # (N, C, 2)
         M = wg.transpose(0, 2, 1) @ grad  # (N, 2, 2): sum over channels of w g g^T
         v = np.einsum("nci,nc->ni", wg, r)  # (N, 2): sum over channels of w r g

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import project
+from ..geometry import project, projection_jacobian
 from .xfeat import sample_map, sample_map_grad
 
 
@@ -52,12 +52,7 @@ def _normal_equations(X: np.ndarray, D: np.ndarray, views: list[DenseView],
         r = val - D[idx]
         r2 = (r * r).sum(1)
         w = 1.0 / (1.0 + r2 / s2)
-        z = Pc[:, 2]
-        duv = np.zeros((len(idx), 2, 3))
-        duv[:, 0, 0], duv[:, 1, 1] = view.K[0, 0] / z, view.K[1, 1] / z
-        duv[:, 0, 2] = -view.K[0, 0] * Pc[:, 0] / z ** 2
-        duv[:, 1, 2] = -view.K[1, 1] * Pc[:, 1] / z ** 2
-        J = grad @ (duv @ view.pose[:, :3])  # (n, C, 3)
+        J = grad @ (projection_jacobian(view.K, Pc) @ view.pose[:, :3])  # (n, C, 3)
         wJ = J * w[:, None, None]
         H[idx] += np.einsum("nca,ncb->nab", wJ, J)
         g[idx] += np.einsum("nca,nc->na", wJ, r)

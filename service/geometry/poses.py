@@ -53,6 +53,18 @@ def project(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:3]
 
 
+def projection_jacobian(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) derivatives of `project(K, P)` by the camera points P (N, 3): for
+    P = (x, y, z), [[fx / z, 0, -fx x / z²], [0, fy / z, -fy y / z²]] (no skew)."""
+    P = np.asarray(points_cam, float)
+    z = P[:, 2]
+    J = np.zeros((len(P), 2, 3))
+    J[:, 0, 0], J[:, 1, 1] = K[0, 0] / z, K[1, 1] / z
+    J[:, 0, 2] = -K[0, 0] * P[:, 0] / z ** 2
+    J[:, 1, 2] = -K[1, 1] * P[:, 1] / z ** 2
+    return J
+
+
 def project_points(K: np.ndarray, pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Project object points with pose and intrinsics."""
     return project(K, transform_points(pose, points))
