@@ -198,6 +198,22 @@ def lmo_task():
 
 
 @pytest.mark.slow
+def test_best_correlation_matches_match_template_per_template():
+    from service.estimators.nearest_view import best_correlation
+
+    rng = np.random.default_rng(0)
+    cells = rng.random((13, 17, 9), dtype=np.float32)
+    templates = [rng.standard_normal((6, 6, 9)).astype(np.float32) for _ in range(5)]
+    expected = np.max([cv2.matchTemplate(cells, t, cv2.TM_CCORR) for t in templates], axis=0)
+    got = best_correlation(cells, np.stack([t.ravel() for t in templates], axis=1), 6)
+    assert got.shape == (8, 12)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    # one window by hand: the best template's sum of products at (y, x) = (2, 3)
+    window = cells[2:8, 3:9]
+    assert got[2, 3] == pytest.approx(max(float((window * t).sum()) for t in templates),
+                                      rel=1e-5)
+
+
 def test_sift_pnp_on_lmo_visible_frames(lmo_task):
     est = build_estimator("sift-pnp", lmo_task.support)
     assert len(est.points) > 100

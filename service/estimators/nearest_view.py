@@ -99,6 +99,16 @@ def hog_cells(gray: np.ndarray) -> np.ndarray:
     return np.minimum(cells, 0.5).astype(np.float32)
 
 
+def best_correlation(cells: np.ndarray, templates: np.ndarray, size: int) -> np.ndarray:
+    """(H - size + 1, W - size + 1) the largest correlation (`cv2.TM_CCORR`) of any template
+    with each size x size window of the (H, W, C) cells; `templates` (size * size * C, n)
+    holds one raveled template per column.  One matrix product over all windows, where
+    `cv2.matchTemplate` would take a pass per template."""
+    win = np.lib.stride_tricks.sliding_window_view(cells, (size, size, cells.shape[2]))[:, :, 0]
+    nh, nw = win.shape[:2]
+    return (win.reshape(nh * nw, -1) @ templates).max(1).reshape(nh, nw)
+
+
 def _disk_cells(radius_frac: float) -> np.ndarray:
     c = (np.arange(_NCELLS) + 0.5) / _NCELLS * 2.0 - 1.0
     yy, xx = np.meshgrid(c, c, indexing="ij")
@@ -267,12 +277,7 @@ class NearestViewEstimator(Estimator):
             wsum = cv2.matchTemplate(cells.sum(-1), ones, cv2.TM_CCORR)
             wsq = cv2.matchTemplate((cells ** 2).sum(-1), ones, cv2.TM_CCORR)
             wnorm = np.sqrt(np.maximum(wsq - wsum ** 2 / (T * T * _BINS), 1e-6))
-            # every window against every template in one product: (windows, T*T*9) x
-            # (T*T*9, templates), the best template per window
-            win = np.lib.stride_tricks.sliding_window_view(cells, (T, T, _BINS))[:, :, 0]
-            nh, nw = win.shape[:2]
-            corr = win.reshape(nh * nw, -1) @ self._template_matrix
-            score = corr.max(1).reshape(nh, nw) / wnorm
+            score = best_correlation(cells, self._template_matrix, T) / wnorm
             if self.params.color_weight > 0:
                 # Centre-surround colour evidence, windows centred like the template window
                 # at (y, x) (cells y..y+5): inner 4x4 cells, outer 8x8 cells.
