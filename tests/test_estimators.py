@@ -197,7 +197,6 @@ def lmo_task():
     return bop.prepare_task(LMO, 2, 5, 32)
 
 
-@pytest.mark.slow
 def test_best_correlation_matches_match_template_per_template():
     from service.estimators.nearest_view import best_correlation
 
@@ -214,6 +213,7 @@ def test_best_correlation_matches_match_template_per_template():
                                       rel=1e-5)
 
 
+@pytest.mark.slow
 def test_sift_pnp_on_lmo_visible_frames(lmo_task):
     est = build_estimator("sift-pnp", lmo_task.support)
     assert len(est.points) > 100
