@@ -196,19 +196,20 @@ class NearestViewEstimator(Estimator):
                 descs.append(self._describe(w.warp(view.image), w.valid(view.image.shape)))
         self.descs = np.stack(descs).astype(np.float32)  # (n_views * n_angles, D)
 
-        # Detection templates: central HOG cells of the upright crops, FPS order.
+        # Detection templates: central HOG cells of the upright crops, FPS order, one
+        # raveled template per column (`best_correlation`).
         centers = camera_centers(poses_n)
         k = min(self.params.n_templates, len(poses_n))
         self.template_ids = farthest_point_sampling(centers, k, directions=True)
         lo = (_NCELLS - _TMPL_CELLS) // 2
-        self.templates = []
+        templates = []
         for i in self.template_ids:
             crop = self.warps[i].warp(_gray(support.views[i].image))
             cells = hog_cells(cv2.resize(crop, (_WORK, _WORK), interpolation=cv2.INTER_AREA))
             t = cells[lo:lo + _TMPL_CELLS, lo:lo + _TMPL_CELLS]
             t = t - t.mean()
-            self.templates.append((t / (np.linalg.norm(t) + 1e-6)).astype(np.float32))
-        self._template_matrix = np.stack([t.ravel() for t in self.templates], axis=1)
+            templates.append((t / (np.linalg.norm(t) + 1e-6)).astype(np.float32).ravel())
+        self._template_matrix = np.stack(templates, axis=1)
 
         self.build_ms = (time.perf_counter() - t0) * 1000.0
 
