@@ -10,8 +10,9 @@ selector -> initial pose, no refiner):
    part of the projected object sphere vs. the rest of the support images), and
    a descriptor of each crop: HOG cells in a central disk + the crop's
    colour-likelihood layout (a soft silhouette, which is what pins the scale).
-2. **Detect**: multi-scale template matching (`cv2.matchTemplate`, normalised
-   cross-correlation) of the support crops' central HOG cells against the HOG
+2. **Detect**: multi-scale template matching (normalised cross-correlation,
+   every window scored against every template in one matrix product:
+   `best_correlation`) of the support crops' central HOG cells against the HOG
    cells of the rescaled query (one scale per object size), plus a
    centre-surround colour back-projection term.  Scales span the support
    distances widened by `distance_range`.  The best few peaks over all scales
